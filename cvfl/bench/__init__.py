@@ -1,0 +1,1 @@
+"""Benchmarks of cvfl's algorithms and of the framework's overhead (plain functions returning dicts)."""

@@ -1,0 +1,207 @@
+"""The ``cvfl`` command line: simulate, data, bench. Thin: parse, call, print."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from cvfl.common.config import ALGORITHMS, DATASETS, MODELS, SCENARIOS, Config, load_config
+from cvfl.common.errors import CvflError
+
+app = typer.Typer(
+    help="Clustered vehicular federated learning: simulate, benchmark, fetch data.",
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+)
+data_app = typer.Typer(help="Data sets: download MNIST / Fashion-MNIST into the cache.", no_args_is_help=True)
+bench_app = typer.Typer(help="Benchmarks: matching solvers, scheduler, simulation overhead.", no_args_is_help=True)
+app.add_typer(data_app, name="data")
+app.add_typer(bench_app, name="bench")
+
+console = Console(stderr=True)
+out_console = Console()
+
+SET_HELP = "Override any config key, dotted (repeatable): --set radio.resource_blocks=3"
+
+
+def resolve_config(
+    config_file: Optional[Path],
+    overrides: Optional[list[str]],
+    **options,
+) -> Config:
+    """Return the config from file, flags and ``--set`` overrides (flags given as None are unset)."""
+    return load_config(config_file, overrides or [], **options)
+
+
+@app.command()
+def simulate(
+    scenario: Optional[str] = typer.Option(None, help=f"World: {' | '.join(SCENARIOS)} [default: freeway]"),
+    dataset: Optional[str] = typer.Option(None, help=f"Data set: {' | '.join(DATASETS)} [default: fmnist]"),
+    model: Optional[str] = typer.Option(None, help=f"Model: {' | '.join(MODELS)} [default: mlp]"),
+    algorithm: Optional[str] = typer.Option(None, help=f"{' | '.join(ALGORITHMS)} [default: cvfl]"),
+    shift: Optional[bool] = typer.Option(None, "--shift/--no-shift", help="Concept shift (label swaps per group)."),
+    rounds: Optional[int] = typer.Option(None, help="Communication rounds [default: 50]."),
+    vehicles: Optional[int] = typer.Option(None, help="Number of vehicles K [default: 30]."),
+    seed: Optional[int] = typer.Option(None, help="Seed of every random choice [default: 0]."),
+    data_dir: Optional[Path] = typer.Option(None, help="Directory with the IDX files of the data set."),
+    config: Optional[Path] = typer.Option(None, "--config", help="TOML config file (e.g. a run's config.toml)."),
+    set_: Optional[list[str]] = typer.Option(None, "--set", help=SET_HELP),
+    out: Path = typer.Option(Path("runs/latest"), help="Output directory: config.toml, metrics.jsonl, summary.json."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Run the CVFL process (or vanilla FL) in-process and write its metrics."""
+    cfg = resolve_config(
+        config,
+        set_,
+        scenario=scenario,
+        dataset=dataset,
+        model=model,
+        algorithm=algorithm,
+        shift=shift,
+        rounds=rounds,
+        vehicles=vehicles,
+        seed=seed,
+        data_dir=str(data_dir) if data_dir is not None else None,
+    )
+    from cvfl.common.datasets import locate_dataset
+    from cvfl.simulation import run_simulation
+
+    if not cfg.run.task:
+        locate_dataset(cfg.run.dataset, cfg.run.data_dir or None)  # fail before the progress bar starts
+    label = f"{cfg.run.algorithm} · {cfg.run.scenario} · {cfg.run.dataset}-{cfg.run.model}" + (" · shift" if cfg.run.shift else "")
+    with Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("acc {task.fields[acc]}  heads {task.fields[heads]}  part. {task.fields[part]}"),
+        TimeElapsedColumn(),
+        console=console,
+        disable=quiet,
+    ) as progress:
+        bar = progress.add_task(label, total=cfg.run.rounds, acc="-", heads="-", part="-")
+
+        def on_round(m: dict) -> None:
+            progress.update(
+                bar, advance=1, acc=f"{m['test_accuracy']:.3f}", heads=m["n_cluster_heads"], part=m["n_participants"]
+            )
+
+        history, summary = run_simulation(cfg, out, on_round)
+    print_summary(summary, out)
+
+
+def print_summary(summary: dict, out: Path) -> None:
+    table = Table(title="cvfl simulate — summary", show_header=True)
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for key, value in summary.items():
+        table.add_row(key, f"{value:.4f}" if isinstance(value, float) else str(value))
+    out_console.print(table)
+    out_console.print(f"outputs in {out}/ (config.toml, metrics.jsonl, summary.json)")
+
+
+@data_app.command("download")
+def data_download(
+    name: str = typer.Argument(..., help=f"Data set: {' | '.join(DATASETS)}"),
+    cache_dir: Optional[Path] = typer.Option(None, help="Cache directory [default: $CVFL_DATA_DIR or ~/.cache/cvfl]."),
+    mirror: Optional[list[str]] = typer.Option(None, help="Base URL to try instead of the canonical ones (repeatable)."),
+) -> None:
+    """Download a data set's four IDX files (sha256-checked) into the cache."""
+    from rich.progress import DownloadColumn, TransferSpeedColumn
+
+    from cvfl.common.download import download_dataset
+
+    with Progress(TextColumn("{task.description}"), BarColumn(), DownloadColumn(), TransferSpeedColumn(), console=console) as progress:
+        bars: dict[str, int] = {}
+
+        def report(file_name: str, done: int, total: int | None) -> None:
+            if file_name not in bars:
+                bars[file_name] = progress.add_task(file_name, total=total)
+            progress.update(bars[file_name], completed=done, total=total)
+
+        path = download_dataset(name, cache_dir=cache_dir, mirrors=mirror or None, progress=report)
+    out_console.print(f"{name}: ready in {path}")
+
+
+@bench_app.command("matching")
+def bench_matching(
+    max_vehicles: int = typer.Option(20_000, help="Largest vehicle count."),
+    quick: bool = typer.Option(False, help="Small sizes only (a smoke run)."),
+) -> None:
+    """Time the exact and ILP matching solvers and the scheduler; check the solvers agree."""
+    from cvfl.bench.matching import run_matching_bench, run_scheduling_bench
+
+    sizes = [n for n in (25, 50, 75, 100, 125, 250, 500, 1000, 2000, 5000, 10000, 20000) if n <= max_vehicles]
+    if quick:
+        sizes = [n for n in sizes if n <= 250]
+    rows = run_matching_bench(sizes=tuple(sizes))
+    table = Table(title="matching: exact vs PuLP/CBC (20% heads)")
+    for column in ("family", "vehicles", "N_max", "exact ms", "CBC ms", "speed-up", "agree"):
+        table.add_column(column, justify="right")
+    for r in rows:
+        ilp = r.get("ilp_ms")
+        table.add_row(
+            r["family"], str(r["n_vehicles"]), str(r["n_max"]), f"{r['exact_ms']:.2f}",
+            "-" if ilp is None else f"{ilp:.1f}",
+            "-" if ilp is None else f"{ilp / r['exact_ms']:.0f}×",
+            "-" if r.get("agree") is None else ("yes" if r["agree"] else "NO"),
+        )
+    out_console.print(table)
+    sched = run_scheduling_bench(sizes=(1000, 10_000, 100_000) if not quick else (1000,))
+    table = Table(title="scheduling: c_k + greedy knapsack (exclusive RBs)")
+    table.add_column("vehicles", justify="right")
+    table.add_column("ms", justify="right")
+    for r in sched:
+        table.add_row(str(r["n_vehicles"]), f"{r['schedule_ms']:.2f}")
+    out_console.print(table)
+    if any(r.get("agree") is False for r in rows):
+        raise CvflError("the exact solver and PuLP/CBC disagree on at least one instance")
+
+
+@bench_app.command("simulate")
+def bench_simulate(
+    rounds: int = typer.Option(50, help="Rounds of the freeway FMNIST-MLP run."),
+    seed: int = typer.Option(0),
+    set_: Optional[list[str]] = typer.Option(None, "--set", help=SET_HELP),
+) -> None:
+    """Compare a cvfl simulate run with a plain PyTorch loop doing the same SGD steps and evaluations."""
+    from cvfl.bench.overhead import run_overhead_bench
+
+    cfg = load_config(None, set_ or [], rounds=rounds, seed=seed)
+    result = run_overhead_bench(cfg)
+    table = Table(title=f"simulation overhead: {rounds} rounds freeway {cfg.run.dataset}-{cfg.run.model}")
+    table.add_column("measure")
+    table.add_column("value", justify="right")
+    for key, value in result.items():
+        table.add_row(key, f"{value:.3f}" if isinstance(value, float) else str(value))
+    out_console.print(table)
+
+
+def main() -> None:
+    """Entry point: one clear line and a non-zero exit on bad input, never a traceback."""
+    try:
+        app(standalone_mode=False)
+    except typer.Exit as exc:
+        sys.exit(exc.exit_code)
+    except typer.Abort:
+        console.print("aborted")
+        sys.exit(130)
+    except typer.TyperException as exc:  # usage errors of typer's (vendored) click
+        print(f"cvfl: error: {exc.format_message()}", file=sys.stderr)
+        sys.exit(2)
+    except CvflError as exc:
+        print(f"cvfl: error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        console.print("interrupted")
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

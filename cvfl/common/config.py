@@ -1,0 +1,336 @@
+"""The configuration tree: typed dataclasses, loaded from TOML, overridden by ``--set``.
+
+Every default is the paper's value (or the authors' code's where the paper is
+silent) and says so. A run writes the fully resolved tree to ``config.toml`` so
+that it can be re-run exactly with ``--config``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on Python 3.10 only
+    import tomli as tomllib
+
+import tomli_w
+
+from cvfl.common.errors import ConfigError
+
+SCENARIOS = ("freeway", "parking-lot")
+DATASETS = ("fmnist", "mnist")
+MODELS = ("mlp", "cnn")
+ALGORITHMS = ("cvfl", "vanilla")
+MOBILITY = ("resample", "continuous")
+RB_SHARING = ("exclusive", "time-slotted")
+LINKAGES = ("average", "complete", "single", "weighted")
+CLUSTERING_MODES = ("auto", "on", "off")
+SIZE_NORMALISATION = ("max", "sum")
+
+
+@dataclass
+class RunConfig:
+    """What to run: the task, the world, the algorithm and the seed."""
+
+    scenario: str = "freeway"  # paper §V-C; "parking-lot" is §V-B
+    dataset: str = "fmnist"
+    model: str = "mlp"  # MLP 784-64-64-10 (paper §V-A)
+    algorithm: str = "cvfl"
+    shift: bool = False  # concept shift: label swaps per vehicle group (paper §V-A)
+    rounds: int = 50  # paper: 50 on the freeway, 30 in the parking lot
+    vehicles: int = 30  # paper: K = 30
+    seed: int = 0
+    data_dir: str = ""  # "" = the cache directory, then Debian's Fashion-MNIST
+    task: str = ""  # "module:callable" returning a cvfl Task; "" = built-in image task
+
+
+@dataclass
+class WorldConfig:
+    """Mobility of the emulated world (DESIGN §3)."""
+
+    mobility: str = "resample"  # paper: positions redrawn every round
+    road_length_m: float = 2000.0  # coverage diameter D (authors' code)
+    v2v_range_m: float = 300.0  # TR (authors' code)
+
+
+@dataclass
+class RadioConfig:
+    """The V2I uplink and V2V sidelink (paper Table "Generated Values")."""
+
+    resource_blocks: int = 4  # paper: 4 RBs
+    rb_sharing: str = "exclusive"  # each RB to at most one cluster-head (docs/decisions.md)
+    model_size_bits: int = 0  # 0 = the model's real serialized size; paper: 160_000
+    rb_bandwidth_hz: float = 180e3  # paper: 180 kHz per RB
+    tx_power_dbm: float = 20.0  # paper: 0.1 W
+    noise_dbm: float = -114.0  # paper: -114 dBm
+    round_deadline_s: float = 0.0  # 0 = none: deadlines are the standing times only
+
+
+@dataclass
+class ClusterConfig:
+    """Cluster formation (problem 13)."""
+
+    max_members: int = 2  # N_max, paper Table "Generated Values"
+    delta_s: float = 2.0  # δ, the head's waiting time for its members (paper)
+    aggregation_s: float = 0.0  # T_agg, negligible for these models
+    matching_solver: str = "exact"  # "exact" or "ilp" (the paper's PuLP/CBC); same optimum
+
+
+@dataclass
+class ClusteringConfig:
+    """Update clustering (Step 5)."""
+
+    enabled: str = "auto"  # auto = on when the run has concept shift (docs/decisions.md)
+    round: int = 25  # t_c (paper)
+    fraction: float = 0.6  # share of vehicles sending raw updates (authors' code: ~60 %)
+    max_clusters: int = 2  # paper
+    linkage: str = "average"  # agglomerative linkage on cosine distances
+    stall_rounds: int = 0  # > 0: also cluster when accuracy has not improved for N rounds
+    stall_tolerance: float = 0.005  # improvement below this counts as a stall
+
+
+@dataclass
+class TrainingConfig:
+    """Local training (authors' code; the paper is silent)."""
+
+    local_epochs: int = 1  # ε = 1 (paper)
+    batch_size: int = 20
+    lr: float = 0.01
+    momentum: float = 0.5
+    batch_seconds: float = 0.005  # emulated time per mini-batch (authors' code: 5 ms)
+    batch_seconds_spread: float = 0.0  # per-vehicle CPU heterogeneity: t_batch × U(1, 1 + spread)
+    time_jitter: float = 0.0  # actual training time = estimate × U(1, 1 + jitter) each round
+    threads: int = 1  # torch intra-op threads; small models run fastest on one
+
+
+@dataclass
+class DataConfig:
+    """Partition of the data set among vehicles (paper §V-A)."""
+
+    shard_size: int = 50  # paper
+    num_shards: int = 1200  # paper
+    min_shards: int = 1  # paper
+    max_shards: int = 30  # paper
+    eval_fraction: float = 0.2  # local evaluation samples per training sample
+    min_eval_samples: int = 20
+    keep_original_group: bool = False  # with shift, add a group that keeps the labels
+
+
+@dataclass
+class DiversityConfig:
+    """Diversity index weights (eq. 9)."""
+
+    gamma_diversity: float = 1 / 3  # γ₁, Gini–Simpson of the label histogram
+    gamma_size: float = 1 / 3  # γ₂, dataset size
+    gamma_age: float = 1 / 3  # γ₃, rounds since last participation
+    size_normalisation: str = "max"  # |D_k| / max|D| ("sum": / Σ|D|, ~1/K)
+
+
+@dataclass
+class Config:
+    """The whole run configuration."""
+
+    run: RunConfig = field(default_factory=RunConfig)
+    world: WorldConfig = field(default_factory=WorldConfig)
+    radio: RadioConfig = field(default_factory=RadioConfig)
+    cluster: ClusterConfig = field(default_factory=ClusterConfig)
+    clustering: ClusteringConfig = field(default_factory=ClusteringConfig)
+    training: TrainingConfig = field(default_factory=TrainingConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    diversity: DiversityConfig = field(default_factory=DiversityConfig)
+
+    @property
+    def clustering_active(self) -> bool:
+        """Return whether Step 5 runs: ``on``, or ``auto`` with concept shift."""
+        mode = self.clustering.enabled
+        return self.run.algorithm == "cvfl" and (
+            mode == "on" or (mode == "auto" and self.run.shift)
+        )
+
+
+_CHOICES = {
+    ("run", "scenario"): SCENARIOS,
+    ("run", "dataset"): DATASETS,
+    ("run", "model"): MODELS,
+    ("run", "algorithm"): ALGORITHMS,
+    ("world", "mobility"): MOBILITY,
+    ("radio", "rb_sharing"): RB_SHARING,
+    ("cluster", "matching_solver"): ("exact", "ilp"),
+    ("clustering", "enabled"): CLUSTERING_MODES,
+    ("clustering", "linkage"): LINKAGES,
+    ("diversity", "size_normalisation"): SIZE_NORMALISATION,
+}
+
+# (section, key) -> (lower bound, inclusive?) for numbers that must be positive or non-negative
+_MINIMUM = {
+    ("run", "rounds"): (1, True),
+    ("run", "vehicles"): (2, True),
+    ("run", "seed"): (0, True),
+    ("world", "road_length_m"): (0, False),
+    ("world", "v2v_range_m"): (0, False),
+    ("radio", "resource_blocks"): (1, True),
+    ("radio", "model_size_bits"): (0, True),
+    ("radio", "rb_bandwidth_hz"): (0, False),
+    ("radio", "round_deadline_s"): (0, True),
+    ("cluster", "max_members"): (0, True),
+    ("cluster", "delta_s"): (0, True),
+    ("cluster", "aggregation_s"): (0, True),
+    ("clustering", "round"): (1, True),
+    ("clustering", "fraction"): (0, False),
+    ("clustering", "max_clusters"): (1, True),
+    ("clustering", "stall_rounds"): (0, True),
+    ("clustering", "stall_tolerance"): (0, True),
+    ("training", "local_epochs"): (1, True),
+    ("training", "batch_size"): (1, True),
+    ("training", "lr"): (0, False),
+    ("training", "momentum"): (0, True),
+    ("training", "batch_seconds"): (0, True),
+    ("training", "batch_seconds_spread"): (0, True),
+    ("training", "time_jitter"): (0, True),
+    ("training", "threads"): (1, True),
+    ("data", "shard_size"): (1, True),
+    ("data", "num_shards"): (1, True),
+    ("data", "min_shards"): (1, True),
+    ("data", "max_shards"): (1, True),
+    ("data", "eval_fraction"): (0, False),
+    ("data", "min_eval_samples"): (1, True),
+    ("diversity", "gamma_diversity"): (0, True),
+    ("diversity", "gamma_size"): (0, True),
+    ("diversity", "gamma_age"): (0, True),
+}
+
+
+def _type_name(kind: type) -> str:
+    return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}[kind]
+
+
+def _coerce(where: str, kind: type, value: Any) -> Any:
+    """Return ``value`` as ``kind`` or raise ConfigError naming the key."""
+    if kind is bool:
+        ok = isinstance(value, bool)
+    elif kind is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif kind is float:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if ok:
+            value = float(value)
+            ok = math.isfinite(value)
+    else:
+        ok = isinstance(value, str)
+    if not ok:
+        raise ConfigError(f"{where} expects {_type_name(kind)}, got {value!r}")
+    return value
+
+
+def _field_types(section: Any) -> dict[str, type]:
+    hints = {"bool": bool, "int": int, "float": float, "str": str}
+    return {f.name: hints[f.type] for f in fields(section)}
+
+
+def _set(config: Config, dotted: str, value: Any) -> None:
+    parts = dotted.split(".")
+    if len(parts) != 2:
+        raise ConfigError(f"unknown key {dotted!r}: keys look like 'section.name', e.g. radio.resource_blocks")
+    section_name, key = parts
+    sections = {f.name for f in fields(config)}
+    if section_name not in sections:
+        raise ConfigError(f"unknown section {section_name!r} in {dotted!r}; sections are {', '.join(sorted(sections))}")
+    section = getattr(config, section_name)
+    types = _field_types(section)
+    if key not in types:
+        raise ConfigError(f"unknown key {dotted!r}; {section_name} has {', '.join(sorted(types))}")
+    setattr(section, key, _coerce(dotted, types[key], value))
+
+
+def parse_override(item: str) -> tuple[str, Any]:
+    """Return (dotted key, value) parsed from a ``KEY=VALUE`` override.
+
+    The value is read as a TOML value (``4``, ``0.5``, ``true``, ``"x"``); a bare
+    word that is not valid TOML is taken as a string (``radio.rb_sharing=time-slotted``).
+    """
+    if "=" not in item:
+        raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. radio.resource_blocks=3")
+    key, raw = item.split("=", 1)
+    key, raw = key.strip(), raw.strip()
+    if not key:
+        raise ConfigError(f"--set {item!r}: the key is empty")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key, value
+
+
+def validate(config: Config) -> Config:
+    """Return ``config`` after checking every choice and range; raise ConfigError otherwise."""
+    for (section_name, key), choices in _CHOICES.items():
+        value = getattr(getattr(config, section_name), key)
+        if value not in choices:
+            raise ConfigError(f"{section_name}.{key} = {value!r} is not one of: {', '.join(choices)}")
+    for (section_name, key), (bound, inclusive) in _MINIMUM.items():
+        value = getattr(getattr(config, section_name), key)
+        if value < bound or (not inclusive and value == bound):
+            relation = "≥" if inclusive else ">"
+            raise ConfigError(f"{section_name}.{key} = {value!r} must be {relation} {bound}")
+    if config.clustering.fraction > 1:
+        raise ConfigError(f"clustering.fraction = {config.clustering.fraction} must be ≤ 1")
+    if config.data.min_shards > config.data.max_shards:
+        raise ConfigError(
+            f"data.min_shards = {config.data.min_shards} exceeds data.max_shards = {config.data.max_shards}"
+        )
+    if config.run.data_dir and not Path(config.run.data_dir).is_dir():
+        raise ConfigError(f"data directory {config.run.data_dir!r} does not exist")
+    return config
+
+
+def load_config(
+    path: str | Path | None = None,
+    overrides: list[str] | None = None,
+    **options: Any,
+) -> Config:
+    """Return the resolved config: defaults, then the TOML file, then options, then ``--set``.
+
+    ``options`` are the ``run`` keys given as command-line flags (``None`` = not given).
+    """
+    config = Config()
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"config file {str(path)!r} does not exist")
+        try:
+            tree = tomllib.loads(path.read_text())
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"config file {str(path)!r} is not valid TOML: {exc}") from None
+        for section_name, table in tree.items():
+            if not isinstance(table, dict):
+                raise ConfigError(f"{path}: top-level key {section_name!r} must be a [section] table")
+            for key, value in table.items():
+                _set(config, f"{section_name}.{key}", value)
+    for key, value in options.items():
+        if value is not None:
+            _set(config, f"run.{key}", value)
+    for item in overrides or []:
+        _set(config, *parse_override(item))
+    return validate(config)
+
+
+def to_dict(config: Config) -> dict[str, dict[str, Any]]:
+    """Return the config as nested plain dicts."""
+    return dataclasses.asdict(config)
+
+
+def dump_config(config: Config, path: str | Path) -> None:
+    """Write the fully resolved config as TOML, loadable again with ``--config``."""
+    Path(path).write_text(tomli_w.dumps(to_dict(config)))
+
+
+def config_keys() -> list[str]:
+    """Return every dotted key, for help texts."""
+    config = Config()
+    return [f"{s.name}.{f.name}" for s in fields(config) for f in fields(getattr(config, s.name))]

@@ -1,0 +1,73 @@
+"""The vehicle's learning logic: local training and preference evaluation.
+
+The same agent runs inside ``cvfl simulate`` (called directly) and inside a
+``cvfl-vehicle`` process (called by its gRPC client); it knows nothing of either.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from cvfl.common.aggregation import Update
+from cvfl.common.config import TrainingConfig
+from cvfl.common.diversity import gini_simpson
+from cvfl.common.models import get_flat, set_flat
+from cvfl.common.population import VehicleData
+from cvfl.common.seeding import torch_generator
+from cvfl.common.task import Task
+
+
+class VehicleAgent:
+    """A vehicle's local data and the two things it does with it: train and evaluate."""
+
+    def __init__(self, data: VehicleData, task: Task, training: TrainingConfig, seed: int) -> None:
+        self.data = data
+        self.task = task
+        self.training = training
+        self.seed = seed
+        self._train_x = task.features("train", data.train_indices)
+        self._train_y = torch.from_numpy(np.asarray(data.train_labels, dtype=np.int64))
+        self._eval_x = task.features("test", data.eval_indices)
+        self._eval_y = torch.from_numpy(np.asarray(data.eval_labels, dtype=np.int64))
+        self.label_histogram = np.bincount(data.train_labels, minlength=task.num_classes)
+
+    @property
+    def vehicle_id(self) -> int:
+        return self.data.vehicle_id
+
+    @property
+    def num_samples(self) -> int:
+        return self.data.num_samples
+
+    @property
+    def gini_simpson(self) -> float:
+        return float(gini_simpson(self.label_histogram)[0])
+
+    def train(self, model: nn.Module, params: np.ndarray, model_version: int, round_index: int) -> tuple[Update, float]:
+        """Return the update Δθ of ε local epochs from ``params``, and the mean training loss."""
+        set_flat(model, params)
+        t = self.training
+        loss = self.task.train(
+            model,
+            self._train_x,
+            self._train_y,
+            epochs=t.local_epochs,
+            batch_size=t.batch_size,
+            lr=t.lr,
+            momentum=t.momentum,
+            generator=torch_generator(self.seed, "train", round_index, self.vehicle_id),
+        )
+        delta = get_flat(model) - params
+        return Update(delta.astype(np.float32), self.num_samples, model_version), float(loss)
+
+    def evaluate(self, model: nn.Module, versions: Sequence[np.ndarray]) -> np.ndarray:
+        """Return the accuracy of every model version on this vehicle's local data (its preferences)."""
+        scores = np.empty(len(versions))
+        for i, params in enumerate(versions):
+            set_flat(model, params)
+            scores[i] = self.task.evaluate(model, self._eval_x, self._eval_y)
+        return scores

@@ -1,0 +1,39 @@
+"""The paper's models (§V-A) and their flat parameter vectors."""
+
+import numpy as np
+import pytest
+import torch
+
+from cvfl.common.models import build_model, get_flat, serialized_size_bits, set_flat
+
+
+def test_mlp_is_784_64_64_10():
+    model = build_model("mlp")
+    expected = 784 * 64 + 64 + 64 * 64 + 64 + 64 * 10 + 10
+    assert get_flat(model).shape == (expected,)
+    assert serialized_size_bits(model) == 32 * expected
+    assert model(torch.zeros(3, 784)).shape == (3, 10)
+
+
+def test_cnn_shapes():
+    model = build_model("cnn")
+    expected = (25 * 10 + 10) + (10 * 25 * 20 + 20) + (320 * 50 + 50) + (50 * 10 + 10)
+    assert get_flat(model).shape == (expected,)
+    assert model(torch.zeros(2, 784)).shape == (2, 10)
+
+
+def test_flat_round_trip_and_shape_check():
+    model = build_model("mlp")
+    flat = np.random.default_rng(0).normal(size=get_flat(model).shape).astype(np.float32)
+    set_flat(model, flat)
+    np.testing.assert_array_equal(get_flat(model), flat)
+    # the model must not share memory with the vector it was loaded from
+    copy = flat.copy()
+    with torch.no_grad():
+        next(model.parameters()).add_(1.0)
+    assert not np.array_equal(get_flat(model), flat)
+    np.testing.assert_array_equal(flat, copy)
+    with pytest.raises(ValueError, match="the model needs"):
+        set_flat(model, flat[:-1])
+    with pytest.raises(ValueError, match="unknown model"):
+        build_model("resnet")
