@@ -1,4 +1,4 @@
-"""Step 5: cosine distance (eq. 10) and agglomerative clustering of updates."""
+"""Step 5: cosine distance (eq. 3) and agglomerative clustering of updates."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""Diversity index I_k (eq. 9)."""
+"""Diversity index I_k (eq. 2)."""
 
 import numpy as np
 import pytest

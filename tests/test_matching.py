@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import itertools
+import time
 
 import numpy as np
 import pytest
 from scipy import sparse
 
+from cvfl.bench.matching import freeway_instance
 from cvfl.server import matching
 from cvfl.server.matching import (
     MatchingSolverError,
@@ -64,11 +66,16 @@ def random_instance(rng, n_members, n_heads, density, unit=False):
 
 @pytest.fixture(params=["auto", "dense", "sparse"])
 def exact_path(request, monkeypatch):
-    """Force each path of the exact solver (dense assignment, sparse LAPJVsp) besides the automatic choice."""
+    """Force each path of the exact solver besides the automatic choice.
+
+    "dense": linear_sum_assignment on replicated slots; "sparse": LAPJVsp on
+    replicated slots, or the maximum flow when all weights are equal.
+    """
     if request.param == "dense":
         monkeypatch.setattr(matching, "_SPARSE_MAX_DENSITY", -1.0)
     elif request.param == "sparse":
         monkeypatch.setattr(matching, "_SPARSE_MAX_DENSITY", 2.0)
+        monkeypatch.setattr(matching, "_DENSE_MIN_CELLS", -1)
     return request.param
 
 
@@ -133,7 +140,7 @@ def test_exact_equals_ilp_on_larger_instances(seed, density, exact_path):
     assert matching_objective(weights, exact) == pytest.approx(matching_objective(weights, ilp), rel=1e-9)
 
 
-def test_unit_weights_reach_maximum_cardinality():
+def test_unit_weights_reach_maximum_cardinality(exact_path):
     rng = np.random.default_rng(7)
     weights = random_instance(rng, 150, 30, 0.1, unit=True)
     exact = solve_b_matching(weights, 3, method="exact")
@@ -213,10 +220,6 @@ def test_invalid_arguments_raise_value_error(weights, capacity, method, message)
 
 
 def test_ilp_time_limit_reached_is_an_error(monkeypatch):
-    class NotSolved:
-        def __init__(self, *args, **kwargs):
-            pass
-
     def fake_solve(self, solver=None, **kwargs):
         self.status, self.sol_status = 0, 0  # "Not Solved"
         return self.status
@@ -281,3 +284,18 @@ def test_formation_weights_validation(kwargs, message):
     arguments.update(kwargs)
     with pytest.raises(ValueError, match=message):
         formation_weights(**arguments)
+
+
+# --------------------------------------------------------------------------- #
+# Speed on the paper's freeway (regression guard)
+# --------------------------------------------------------------------------- #
+
+
+@pytest.mark.parametrize("preference", [False, True])
+def test_freeway_twenty_thousand_vehicles_within_a_second(preference):
+    # chain-like graphs are where SciPy's Hopcroft-Karp blows up (scipy#26147)
+    weights = freeway_instance(np.random.default_rng(0), 20_000, preference=preference)
+    start = time.perf_counter()
+    assignment = solve_b_matching(weights, 5)
+    assert time.perf_counter() - start < 1.5
+    assert (assignment >= 0).sum() > 0.9 * weights.shape[0]

@@ -11,7 +11,7 @@ Instance families for problem 13 (members × heads, 20 % of the vehicles heads):
     iff the pair is within the 300 m V2V range and its link lifetime (eq. 8)
     outlasts the member's training + upload time (1–5 s); weight 1 (one model).
 ``freeway-pref``
-    the same graph, weights a model preference uniform in (0, 1] (eq. 11).
+    the same graph, weights a model preference uniform in (0, 1] (eq. 4).
 
 The dense family is capped at ``dense_max_vehicles`` (default 5,000): its
 replicated-slot matrix grows as n², 4,000 × 5,000 cells already at N_max = 5.
@@ -31,7 +31,7 @@ from cvfl.common.channel import RadioParams, link_lifetime_s, standing_time_s, t
 from cvfl.common.mobility import FreewayParams, drop_freeway, freeway_density_per_m
 from cvfl.common.world import v2i_rates_bps, v2v_pairs_within_range
 from cvfl.server.matching import MatchingSolverError, matching_objective, solve_b_matching
-from cvfl.server.scheduling import select_cluster_heads
+from cvfl.server.scheduling import select_cluster_heads, select_direct_uploaders
 
 __all__ = [
     "FAMILIES",
@@ -40,6 +40,7 @@ __all__ = [
     "format_rows",
     "run_matching_bench",
     "run_scheduling_bench",
+    "scheduling_instance",
 ]
 
 FAMILIES: tuple[str, ...] = ("dense", "freeway", "freeway-pref")
@@ -253,11 +254,17 @@ def run_scheduling_bench(
     """Return one row per (size, sharing rule): time of c_k + greedy selection and its outcome.
 
     Row keys: n_vehicles, rb_sharing, schedule_ms (median of ``repeats``,
-    costs included), n_feasible, n_heads.
+    costs included), n_feasible, n_heads, direct_ms (the vanilla baseline's
+    :func:`select_direct_uploaders` on the same vehicles, once per size).
     """
     rows: list[dict] = []
     for n_vehicles in sizes:
         inputs = scheduling_instance(np.random.default_rng([seed, n_vehicles]), n_vehicles, resource_blocks)
+        direct_ms, _ = _time_ms(
+            lambda: select_direct_uploaders(inputs["rate_bps"], inputs["standing_time_s"],
+                                            inputs["train_time_s"], model_bits, rng=seed),
+            repeats,
+        )
         for sharing in rb_sharing:
             schedule_ms, schedule = _time_ms(
                 lambda: select_cluster_heads(model_bits=model_bits, delta_s=delta_s, rb_sharing=sharing,
@@ -267,6 +274,7 @@ def run_scheduling_bench(
             rows.append({
                 "n_vehicles": n_vehicles, "rb_sharing": sharing, "schedule_ms": schedule_ms,
                 "n_feasible": int(schedule.feasible.sum()), "n_heads": schedule.n_heads,
+                "direct_ms": direct_ms,
             })
     return rows
 

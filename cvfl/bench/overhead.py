@@ -60,15 +60,16 @@ def plain_pytorch_replay(fleet: LocalFleet, log: list, initial: np.ndarray, conf
                     torch.nn.utils.vector_to_parameters(params, model.parameters())
                     for _, _, ex, ey in data:
                         (model(ex).argmax(1) == ey).float().mean()
-                    chunk = len(test_y) // groups
-                    for g in range(groups):
-                        (model(test_x[g * chunk : (g + 1) * chunk]).argmax(1) == test_y[g * chunk : (g + 1) * chunk]).float().mean()
+                # test accuracy: one version per shift group, as the engine does
+                chunk = len(test_y) // groups
+                for g in range(groups):
+                    (model(test_x[g * chunk : (g + 1) * chunk]).argmax(1) == test_y[g * chunk : (g + 1) * chunk]).float().mean()
             continue
         sums = [torch.zeros_like(p) for p in global_params]
         weights = [0] * len(global_params)
         for vehicle, version in payload:
             x, y, _, _ = data[vehicle]
-            torch.nn.utils.vector_to_parameters(global_params[version], model.parameters())
+            torch.nn.utils.vector_to_parameters(global_params[version].clone(), model.parameters())
             optimizer = torch.optim.SGD(model.parameters(), lr=t.lr, momentum=t.momentum)
             for _ in range(t.local_epochs):
                 order = torch.randperm(len(y), generator=generator)
@@ -91,6 +92,9 @@ def run_overhead_bench(config: Config) -> dict:
     recorder = RecordingFleet(fleet)
     engine.fleet = recorder
     initial = engine.state.versions[0].copy()
+    # torch imports its compiler stack the first time an optimizer is built (~1 s):
+    # pay that once, outside both timings.
+    torch.optim.SGD(fleet.model.parameters(), lr=0.1)
     started = time.perf_counter()
     history = engine.run()
     cvfl_s = time.perf_counter() - started

@@ -124,7 +124,7 @@ class DataConfig:
 
 @dataclass
 class DiversityConfig:
-    """Diversity index weights (eq. 9)."""
+    """Diversity index weights (eq. 2)."""
 
     gamma_diversity: float = 1 / 3  # γ₁, Gini–Simpson of the label histogram
     gamma_size: float = 1 / 3  # γ₂, dataset size

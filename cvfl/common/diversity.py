@@ -1,4 +1,4 @@
-"""The diversity index I_k of a vehicle's dataset (eq. 9)."""
+"""The diversity index I_k of a vehicle's dataset (eq. 2)."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ def diversity_index(
     gamma: tuple[float, float, float] = (1 / 3, 1 / 3, 1 / 3),
     size_normalisation: str = "max",
 ) -> np.ndarray:
-    """Return I_k = γ₁·GS_k + γ₂·size_k + γ₃·age_k / R for every vehicle (eq. 9).
+    """Return I_k = γ₁·GS_k + γ₂·size_k + γ₃·age_k / R for every vehicle (eq. 2).
 
     Parameters
     ----------
@@ -46,4 +46,4 @@ def diversity_index(
     size_term = sizes / denominator if denominator > 0 else np.zeros_like(sizes)
     age_term = np.asarray(age_rounds, dtype=np.float64) / planned_rounds
     g1, g2, g3 = gamma
-    return g1 * gini_simpson(counts) + g2 * size_term + g3 * age_term  # eq. 9
+    return g1 * gini_simpson(counts) + g2 * size_term + g3 * age_term  # eq. 2

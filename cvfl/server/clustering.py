@@ -17,7 +17,7 @@ from cvfl.common.aggregation import Update, fedavg
 
 
 def cosine_distances(updates: np.ndarray) -> np.ndarray:
-    """Return the condensed matrix of 1 − sim(k, l) between update rows (eq. 10).
+    """Return the condensed matrix of 1 − sim(k, l) between update rows (eq. 3).
 
     The similarity is between the *updates* Δθ (the paper's denominator with θ is
     a typo), so it lies in [−1, 1] and the distance in [0, 2]. A zero update has no

@@ -3,7 +3,7 @@
 Members (vehicles that are not cluster-heads) are matched to cluster-heads:
 each member to at most one head, each head to at most ``N_max`` members,
 maximising Σ R_{v,h}·ζ_{v,h}.  ζ folds the time constraints (13d)–(13e) into the
-weights (eq. 11 and §IV-B of Taïk, Mlika & Cherkaoui), so what remains is a
+weights (eq. 4 and §IV-B of Taïk, Mlika & Cherkaoui), so what remains is a
 bipartite b-matching.
 
 Two solvers reach the same optimum:
@@ -16,7 +16,7 @@ Two solvers reach the same optimum:
     which turns the b-matching into an assignment problem, solved by SciPy's
     shortest-augmenting-path codes (dense ``linear_sum_assignment``, or the sparse
     LAPJVsp ``min_weight_full_bipartite_matching``), or, when every edge has
-    the same weight, by Hopcroft–Karp maximum cardinality matching.
+    the same weight, by a maximum flow (Dinic).
     Milliseconds at a thousand vehicles.
 """
 
@@ -28,7 +28,7 @@ import numpy as np
 import pulp
 from scipy import sparse
 from scipy.optimize import linear_sum_assignment
-from scipy.sparse.csgraph import maximum_bipartite_matching, min_weight_full_bipartite_matching
+from scipy.sparse.csgraph import maximum_flow, min_weight_full_bipartite_matching
 
 __all__ = [
     "MATCHING_METHODS",
@@ -41,11 +41,15 @@ __all__ = [
 #: Accepted values of ``method``.
 MATCHING_METHODS: tuple[str, ...] = ("exact", "ilp")
 
-# Choice of the exact path, measured on this machine (benchmarks in
-# cvfl/bench/matching.py, numbers in docs/decisions.md): the sparse LAPJVsp wins
-# below ~5 % density, the dense assignment above; above ~2·10⁷ dense cells the
-# dense path is too large to hold comfortably whatever the density.
-_SPARSE_MAX_DENSITY = 0.05
+# Choice of the exact path, measured on this machine (2 cores; the crossover
+# study is in docs/decisions.md): with the smaller side as LAPJVsp's rows, the
+# sparse path wins at densities up to ~20 % from ~500 vehicles on, on random and
+# freeway graphs alike; the dense assignment wins on tiny instances (< 10⁵
+# member × slot cells, where both take well under a millisecond) and on dense
+# ones; above 2·10⁷ cells the dense matrix is too large to build whatever the
+# density.
+_SPARSE_MAX_DENSITY = 0.2
+_DENSE_MIN_CELLS = 100_000
 _DENSE_MAX_CELLS = 20_000_000
 
 
@@ -76,7 +80,7 @@ def formation_weights(
     Parameters
     ----------
     preference : numpy.ndarray or None
-        (M, H) R_{v,h} (eq. 11): accuracy of head h's model version on member
+        (M, H) R_{v,h} (eq. 4): accuracy of head h's model version on member
         v's data, in [0, 1].  None when only one model is trained (R ≡ 1).
     member_train_s : numpy.ndarray
         (M,) training time of each member, seconds.
@@ -121,7 +125,7 @@ def formation_weights(
     head_deadline_s = head_train + delta_s  # T_h = t_h^train + δ
     # problem 13, constraints (13d)-(13e) folded into ζ
     zeta = (rate > 0) & (done_s <= lifetime) & (done_s <= head_deadline_s[None, :])
-    # eq. 11 × ζ
+    # eq. 4 × ζ
     return np.where(zeta, relationship, 0.0)
 
 
@@ -203,67 +207,119 @@ def matching_objective(weights: np.ndarray | sparse.sparray, assignment: np.ndar
 
 
 def _solve_exact(rows, cols, edge_w, cap, shape) -> np.ndarray:
-    """Return the indices of the chosen edges of a maximum-weight b-matching (combinatorial)."""
+    """Return the indices of the chosen edges of a maximum-weight b-matching (combinatorial).
+
+    ``rows, cols`` are sorted by (row, col) and unique (see :func:`_edges`).
+    """
     n_heads = shape[1]
-    members, row_local = np.unique(rows, return_inverse=True)
+    # members with at least one edge, renumbered 0..n-1 (rows are sorted)
+    new_member = np.concatenate(([True], rows[1:] != rows[:-1]))
+    row_local = np.cumsum(new_member) - 1
+    n_members = int(row_local[-1]) + 1
     degree = np.bincount(cols, minlength=n_heads)
     # a head never needs more slots than it has candidate members
     slots = np.minimum(cap, degree)
+    cells = n_members * int(slots.sum())
+    density = rows.size / (n_members * np.count_nonzero(degree))
+    if cells <= _DENSE_MIN_CELLS or (density > _SPARSE_MAX_DENSITY and cells <= _DENSE_MAX_CELLS):
+        return _solve_dense_assignment(row_local, cols, edge_w, slots, n_members)
     if edge_w.max() == edge_w.min():
         # all edges weigh the same: the optimum is a maximum-cardinality b-matching
-        return _solve_cardinality(row_local, cols, slots, members.size)
+        return _solve_cardinality(row_local, cols, slots, n_members)
+    return _solve_sparse_assignment(row_local, cols, edge_w, slots, n_members)
+
+
+def _slot_graph(row_local, cols, slots, n_members, edge_values, *, member_rows, dummy_value):
+    """Return (CSR biadjacency, index of the first real column) between members and head slots.
+
+    Head h is replicated into ``slots[h]`` identical slots; edge (v, h) becomes
+    an entry (v, s) for each slot s of h, valued ``edge_values[edge]``.  Rows
+    are the members if ``member_rows`` else the slots.  Every row also gets a
+    private dummy column valued ``dummy_value``; the dummies are columns
+    0..rows-1, the real columns follow.  Built straight in CSR order (edges are
+    sorted by member), with no sort of the entries.
+    """
     n_slots = int(slots.sum())
-    density = rows.size / (members.size * np.count_nonzero(degree))
-    if density <= _SPARSE_MAX_DENSITY or members.size * n_slots > _DENSE_MAX_CELLS:
-        return _solve_sparse_assignment(row_local, cols, edge_w, slots, members.size)
-    return _solve_dense_assignment(row_local, cols, edge_w, slots, members.size)
-
-
-def _slot_edges(row_local, cols, slots):
-    """Return (edge index, slot column) of every edge replicated onto its head's slots."""
     first_slot = np.concatenate(([0], np.cumsum(slots)[:-1]))
-    per_edge = slots[cols]
-    edge_of = np.repeat(np.arange(cols.size), per_edge)
-    offset = np.arange(edge_of.size) - np.repeat(np.cumsum(per_edge) - per_edge, per_edge)
-    return edge_of, first_slot[cols[edge_of]] + offset
+    if member_rows:
+        per_edge = slots[cols]
+        edge_of = np.repeat(np.arange(cols.size), per_edge)
+        offset = np.arange(edge_of.size) - np.repeat(np.cumsum(per_edge) - per_edge, per_edge)
+        column = first_slot[cols[edge_of]] + offset
+        row_of_entry = row_local[edge_of]
+        n_rows, n_columns = n_members, n_slots
+    else:
+        by_head = np.argsort(cols, kind="stable")  # members ascending within a head
+        degree = np.bincount(cols, minlength=slots.size)
+        head_start = np.concatenate(([0], np.cumsum(degree)[:-1]))
+        head_of_slot = np.repeat(np.arange(slots.size), slots)
+        per_slot = degree[head_of_slot]
+        row_of_entry = np.repeat(np.arange(n_slots), per_slot)
+        offset = np.arange(row_of_entry.size) - np.repeat(np.cumsum(per_slot) - per_slot, per_slot)
+        edge_of = by_head[head_start[head_of_slot[row_of_entry]] + offset]
+        column = row_local[edge_of]
+        n_rows, n_columns = n_slots, n_members
+    counts = np.bincount(row_of_entry, minlength=n_rows)
+    values = edge_values[edge_of]
+    # dummy columns come first (0..n_rows-1), each at the head of its row: SciPy's
+    # feasibility check then matches every row to its dummy at once (its
+    # Hopcroft-Karp search is exponential on chain-like graphs, scipy#26147)
+    indptr = np.concatenate(([0], np.cumsum(counts + 1)))
+    position = np.arange(row_of_entry.size) + row_of_entry + 1  # this row's and earlier rows' dummies
+    indices = np.empty(indptr[-1], dtype=np.int64)
+    data = np.empty(indptr[-1], dtype=values.dtype)
+    indices[position], data[position] = n_rows + column, values
+    indices[indptr[:-1]], data[indptr[:-1]] = np.arange(n_rows), dummy_value
+    graph = sparse.csr_array((data, indices, indptr), shape=(n_rows, n_rows + n_columns))
+    return graph, n_rows
 
 
 def _solve_cardinality(row_local, cols, slots, n_members) -> np.ndarray:
-    """Return the chosen edges of a maximum-cardinality b-matching (Hopcroft–Karp on slots)."""
-    edge_of, slot = _slot_edges(row_local, cols, slots)
-    n_slots = int(slots.sum())
-    graph = sparse.csr_array(
-        (np.ones(edge_of.size, dtype=np.int8), (row_local[edge_of], slot)),
-        shape=(n_members, n_slots),
-    )
-    slot_of_member = maximum_bipartite_matching(graph, perm_type="column")
-    return _edges_from_slots(row_local, cols, slots, slot_of_member)
+    """Return the chosen edges of a maximum-cardinality b-matching, as a maximum flow (Dinic).
+
+    source → member (capacity 1) → head (1 per edge) → sink (capacity N_max):
+    an integral maximum flow is a maximum b-matching, with no slot replication.
+    (SciPy's Hopcroft–Karp, ``maximum_bipartite_matching``, is not used: it takes
+    exponential time on chain-like graphs such as a freeway's, scipy#26147.)
+    """
+    n_heads = slots.size
+    source, sink = n_members + n_heads, n_members + n_heads + 1
+    tail = np.concatenate((np.full(n_members, source), row_local, n_members + np.arange(n_heads)))
+    head = np.concatenate((np.arange(n_members), n_members + cols, np.full(n_heads, sink)))
+    capacity = np.concatenate((np.ones(n_members + cols.size), slots)).astype(np.int32)
+    network = sparse.csr_array((capacity, (tail, head)), shape=(sink + 1, sink + 1))
+    flow = maximum_flow(network, source, sink, method="dinic").flow
+    member_to_head = sparse.csr_array(flow[:n_members][:, n_members:n_members + n_heads])
+    member_to_head.eliminate_zeros()
+    matched = sparse.coo_array(member_to_head)
+    positive = matched.data > 0
+    n_heads_key = np.int64(n_heads)
+    edge_key = row_local.astype(np.int64) * n_heads_key + cols
+    return np.searchsorted(edge_key, matched.row[positive].astype(np.int64) * n_heads_key
+                           + matched.col[positive])
 
 
 def _solve_sparse_assignment(row_local, cols, edge_w, slots, n_members) -> np.ndarray:
-    """Return the chosen edges via LAPJVsp on slots, one private zero-weight dummy per member.
+    """Return the chosen edges via LAPJVsp on slots, with one private dummy per vertex of the smaller side.
 
-    The dummy makes a matching that covers every member always exist; costs are
-    shifted, C − w with C > max w, so every stored entry is > 0 (LAPJVsp needs
-    non-zero entries) and a real edge is always cheaper than the dummy.
+    The smaller side (members, or slots) is the row side; each row gets a
+    private dummy column, so a matching covering every row always exists.
+    Costs are shifted, C − w with C > max w, so every stored entry is > 0
+    (LAPJVsp needs non-zero entries) and a real edge always beats the dummy:
+    the minimum full matching then has cost (rows · C − Σ w) of a maximum-weight
+    b-matching.
     """
-    edge_of, slot = _slot_edges(row_local, cols, slots)
-    n_slots = int(slots.sum())
     shift = float(edge_w.max()) + 1.0
-    graph = sparse.csr_array(
-        (
-            np.concatenate((shift - edge_w[edge_of], np.full(n_members, shift))),
-            (
-                np.concatenate((row_local[edge_of], np.arange(n_members))),
-                np.concatenate((slot, n_slots + np.arange(n_members))),
-            ),
-        ),
-        shape=(n_members, n_slots + n_members),
-    )
-    member_idx, column = min_weight_full_bipartite_matching(graph)
+    member_rows = n_members <= int(slots.sum())
+    graph, n_dummies = _slot_graph(row_local, cols, slots, n_members, shift - edge_w,
+                                   member_rows=member_rows, dummy_value=shift)
+    row_idx, col_idx = min_weight_full_bipartite_matching(graph)
+    real = col_idx >= n_dummies
     slot_of_member = np.full(n_members, -1, dtype=np.int64)
-    real = column < n_slots
-    slot_of_member[member_idx[real]] = column[real]
+    if member_rows:
+        slot_of_member[row_idx[real]] = col_idx[real] - n_dummies
+    else:
+        slot_of_member[col_idx[real] - n_dummies] = row_idx[real]
     return _edges_from_slots(row_local, cols, slots, slot_of_member)
 
 
@@ -293,12 +349,10 @@ def _edges_from_slots(row_local, cols, slots, slot_of_member) -> np.ndarray:
     head_of_slot = np.repeat(np.arange(slots.size), slots)
     matched = np.flatnonzero(slot_of_member >= 0)
     head = head_of_slot[slot_of_member[matched]]
-    # locate edge (member, head) in the edge list; edges are unique per pair
+    # edges are sorted by (member, head) and unique: binary search their keys
     n_heads = slots.size
     edge_key = row_local.astype(np.int64) * n_heads + cols
-    order = np.argsort(edge_key, kind="stable")
-    position = np.searchsorted(edge_key[order], matched.astype(np.int64) * n_heads + head)
-    return order[position]
+    return np.searchsorted(edge_key, matched.astype(np.int64) * n_heads + head)
 
 
 def _solve_ilp(rows, cols, edge_w, cap, time_limit_s) -> np.ndarray:
@@ -354,23 +408,25 @@ def _add_grouped_constraints(problem, m, group, bound) -> None:
 
 
 def _edges(weights):
-    """Return (rows, cols, weights, shape) of the positive edges, after validating ``weights``."""
+    """Return (rows, cols, weights, shape) of the positive edges, sorted by (row, col), after validation."""
     if sparse.issparse(weights):
-        coo = sparse.csr_array(weights, dtype=np.float64, copy=True)
-        coo.sum_duplicates()
-        coo = coo.tocoo()
-        if coo.ndim != 2:
-            raise ValueError(f"weights must be 2-D (members × heads), got shape {coo.shape}")
-        data = np.asarray(coo.data, dtype=np.float64)
+        if weights.ndim != 2:
+            raise ValueError(f"weights must be 2-D (members × heads), got shape {weights.shape}")
+        csr = sparse.csr_array(weights)
+        if not csr.has_canonical_format:
+            csr = csr.copy()
+            csr.sum_duplicates()  # also sorts the column indices
+        data = np.asarray(csr.data, dtype=np.float64)
         _check_weight_values(data)
+        rows = np.repeat(np.arange(csr.shape[0], dtype=np.int64), np.diff(csr.indptr))
+        cols = csr.indices.astype(np.int64)
         positive = data > 0
-        return (coo.row[positive].astype(np.int64), coo.col[positive].astype(np.int64),
-                data[positive], coo.shape)
+        return rows[positive], cols[positive], data[positive], csr.shape
     dense = np.asarray(weights, dtype=np.float64)
     if dense.ndim != 2:
         raise ValueError(f"weights must be 2-D (members × heads), got shape {dense.shape}")
     _check_weight_values(dense)
-    rows, cols = np.nonzero(dense)
+    rows, cols = np.nonzero(dense)  # row-major: sorted by (row, col)
     return rows.astype(np.int64), cols.astype(np.int64), dense[rows, cols], dense.shape
 
 

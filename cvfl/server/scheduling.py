@@ -139,7 +139,7 @@ def head_upload_budget_s(
     Parameters
     ----------
     standing_time_s : array_like
-        T_k, seconds the vehicle stays in coverage (eq. 7), may be +inf.
+        T_k, seconds the vehicle stays in coverage (eq. 5), may be +inf.
     train_time_s : array_like
         Estimated local training time, seconds.
     delta_s : float
@@ -167,7 +167,7 @@ def min_upload_rate_bps(model_bits: float, budget_s: np.ndarray | float) -> np.n
     if np.isnan(budget).any():
         raise ValueError("budget_s contains NaN")
     with np.errstate(divide="ignore"):
-        # paper eq. after (7): t_up = s / r_min
+        # eq. 6: t_up = s / r_min
         return np.where(budget > 0, model_bits / np.where(budget > 0, budget, 1.0), np.inf)
 
 
@@ -181,7 +181,7 @@ def rb_costs(rate_bps: np.ndarray, min_rate_bps: np.ndarray) -> np.ndarray:
     Parameters
     ----------
     rate_bps : numpy.ndarray
-        (K, Q) achievable V2I rate of vehicle k on RB q (eq. 6), ≥ 0.
+        (K, Q) achievable V2I rate of vehicle k on RB q (eq. 7), ≥ 0.
     min_rate_bps : numpy.ndarray
         (K,) minimum rate r_min of each vehicle, ≥ 0, may be +inf.
 
@@ -235,11 +235,11 @@ def select_cluster_heads(
     Parameters
     ----------
     diversity : numpy.ndarray
-        (K,) diversity index I_k (eq. 9), ≥ 0.
+        (K,) diversity index I_k (eq. 2), ≥ 0.
     rate_bps : numpy.ndarray
-        (K, Q) achievable V2I rate of vehicle k on RB q (eq. 6), ≥ 0.
+        (K, Q) achievable V2I rate of vehicle k on RB q (eq. 7), ≥ 0.
     standing_time_s : numpy.ndarray
-        (K,) standing time T_k (eq. 7), ≥ 0, +inf for a parked vehicle.
+        (K,) standing time T_k (eq. 5), ≥ 0, +inf for a parked vehicle.
     train_time_s : numpy.ndarray
         (K,) estimated training time, ≥ 0.
     model_bits : float
@@ -326,9 +326,9 @@ def select_direct_uploaders(
     Parameters
     ----------
     rate_bps : numpy.ndarray
-        (K, Q) achievable V2I rate of vehicle k on RB q (eq. 6), ≥ 0.
+        (K, Q) achievable V2I rate of vehicle k on RB q (eq. 7), ≥ 0.
     standing_time_s : numpy.ndarray
-        (K,) standing time T_k (eq. 7), ≥ 0, may be +inf.
+        (K,) standing time T_k (eq. 5), ≥ 0, may be +inf.
     train_time_s : numpy.ndarray
         (K,) estimated training time, ≥ 0.
     model_bits : float
@@ -454,7 +454,7 @@ def _best_rb_sets(
         cumulative = np.cumsum(ranked, axis=1)
         start = np.maximum(ready_s, threshold_s)
         with np.errstate(divide="ignore"):
-            # t_up = s / Σ_q r_k^q (eq. 6 summed over the RB set)
+            # t_up = s / Σ_q r_k^q (eq. 7 summed over the RB set)
             end = start[:, None] + model_bits / cumulative
         end[~(cumulative > 0)] = np.inf
         ends[j, :, :available.sum()] = end
