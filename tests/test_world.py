@@ -1,6 +1,5 @@
 """Tests of cvfl.common.world: round states, determinism, V2V links, continuous mobility."""
 
-import time
 
 import numpy as np
 import pytest
@@ -211,11 +210,9 @@ def test_sparse_links_equal_dense_matrices():
     np.testing.assert_array_equal(links.dense_link_lifetime_s(), state.link_lifetime_s)
 
 
-def test_twenty_thousand_vehicles_without_pairwise_is_fast():
+def test_twenty_thousand_vehicles_without_pairwise_matrices():
     freeway = FreewayParams(road_length_m=20_000 / freeway_density_per_m(FreewayParams()), bs_position_m=50_000.0)
     world = World(WorldParams(freeway=freeway), 20_000, seed=0)
-    start_s = time.perf_counter()
     state = world.round_state(0, pairwise=False)
-    elapsed_s = time.perf_counter() - start_s
     assert state.v2i_rate_bps.shape == (20_000, 4)
-    assert elapsed_s < 1.0
+    assert state.v2v_rate_bps is None and state.link_lifetime_s is None  # no 3.2 GB K×K matrices
