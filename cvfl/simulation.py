@@ -121,7 +121,8 @@ class GroupTestEvaluator:
 
         scores = []
         for g in range(self.population.num_groups):
-            votes = np.bincount(preferred[self._groups == g], minlength=len(versions))
+            group = preferred[self._groups == g]
+            votes = np.bincount(group[group >= 0], minlength=len(versions))  # −1: did not report
             set_flat(self.model, versions[int(votes.argmax())])
             scores.append(self.task.evaluate(self.model, self._x[g], self._y[g]))
         return float(np.mean(scores))

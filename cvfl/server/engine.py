@@ -148,15 +148,22 @@ class RoundEngine:
         """Return this round's metrics and the next round's feedback."""
         started = time.perf_counter()
         state = self.world.round_state(round_index - 1, self.state.elapsed_s)  # the world counts from 0
+        # Only vehicles that answered Step 1 take part; arrays below are aligned with ``ids``.
+        feedback = sorted(feedback, key=lambda f: f.vehicle_id)
+        ids = np.array([f.vehicle_id for f in feedback], dtype=np.int64)
         estimate_s = self._training_estimates(feedback)
-        actual_s = actual_training_s(
-            estimate_s, self.config.training.time_jitter, rng(self.config.run.seed, "jitter", round_index)
+        slowdown = actual_training_s(
+            np.ones(self.config.run.vehicles), self.config.training.time_jitter,
+            rng(self.config.run.seed, "jitter", round_index),
         )
+        actual_s = estimate_s * slowdown[ids]
         clustering_round = self._is_clustering_round(round_index)
-        if clustering_round:
-            plan, info = self._plan_raw_round(round_index, state, actual_s)
+        if len(ids) == 0:
+            plan, info = RoundPlan(round_index, ()), _no_schedule()
+        elif clustering_round:
+            plan, info = self._plan_raw_round(round_index, state, ids, actual_s)
         else:
-            plan, info = self._plan_round(round_index, state, feedback, estimate_s, actual_s)
+            plan, info = self._plan_round(round_index, state, ids, feedback, estimate_s, actual_s)
         outcome = self.fleet.execute(plan, self.state.versions)
         self._aggregate(outcome, clustering_round)
         self._age(outcome)
@@ -187,26 +194,31 @@ class RoundEngine:
         self,
         round_index: int,
         state: RoundState,
+        ids: np.ndarray,
         feedback: list[Feedback],
         estimate_s: np.ndarray,
         actual_s: np.ndarray,
     ) -> tuple[RoundPlan, dict]:
+        """Plan Steps 2–4 over the available vehicles ``ids`` (all indices below are into ``ids``)."""
         if self.config.run.algorithm == "vanilla":
-            return self._plan_vanilla(round_index, state, estimate_s, actual_s)
+            return self._plan_vanilla(round_index, state, ids, estimate_s, actual_s)
         cfg = self.config
+        v2i_rate_bps = state.v2i_rate_bps[ids]
+        v2v_rate_bps = state.v2v_rate_bps[np.ix_(ids, ids)]
+        link_lifetime_s = state.link_lifetime_s[np.ix_(ids, ids)]
         histogram = np.stack([f.label_histogram for f in feedback])
         diversity = diversity_index(
             histogram,
-            self.state.age_rounds,
+            self.state.age_rounds[ids],
             cfg.run.rounds,
             gamma=(cfg.diversity.gamma_diversity, cfg.diversity.gamma_size, cfg.diversity.gamma_age),
             size_normalisation=cfg.diversity.size_normalisation,
         )
-        deadline_s = self._deadlines_s(state)
+        deadline_s = self._deadlines_s(state)[ids]
         tick = time.perf_counter()
         schedule = scheduling.select_cluster_heads(
             diversity,
-            state.v2i_rate_bps,
+            v2i_rate_bps,
             deadline_s,
             estimate_s,
             self.model_bits,
@@ -229,8 +241,8 @@ class RoundEngine:
             weights = matching.formation_weights(
                 relation,
                 estimate_s[candidates],
-                state.v2v_rate_bps[np.ix_(candidates, heads)],
-                state.link_lifetime_s[np.ix_(candidates, heads)],
+                v2v_rate_bps[np.ix_(candidates, heads)],
+                link_lifetime_s[np.ix_(candidates, heads)],
                 estimate_s[heads],
                 self.model_bits,
                 cfg.cluster.delta_s,
@@ -244,16 +256,16 @@ class RoundEngine:
             collect_s = actual_s[h] + cfg.cluster.delta_s  # the head waits δ after its own training
             rbs = schedule.resource_blocks_of(int(h))
             start_s = max(float(schedule.upload_start_s[i]), collect_s + cfg.cluster.aggregation_s)
-            members = tuple(int(candidates[j]) for j in np.flatnonzero(assignment == i))
+            members = [int(candidates[j]) for j in np.flatnonzero(assignment == i)]
             plans.append(
                 VehiclePlan(
-                    vehicle_id=int(h),
+                    vehicle_id=int(ids[h]),
                     role="head",
                     model_version=int(head_version[i]),
-                    members=members,
+                    members=tuple(int(ids[v]) for v in members),
                     resource_blocks=rbs,
                     ready_s=float(actual_s[h]),
-                    arrival_s=start_s + transfer_s(self.model_bits, state.v2i_rate_bps[h, list(rbs)].sum()),
+                    arrival_s=start_s + transfer_s(self.model_bits, v2i_rate_bps[h, list(rbs)].sum()),
                     deadline_s=float(deadline_s[h]),
                     collect_deadline_s=float(collect_s),
                 )
@@ -261,14 +273,14 @@ class RoundEngine:
             for v in members:
                 plans.append(
                     VehiclePlan(
-                        vehicle_id=v,
+                        vehicle_id=int(ids[v]),
                         role="member",
                         model_version=int(head_version[i]),
-                        head_id=int(h),
+                        head_id=int(ids[h]),
                         ready_s=float(actual_s[v]),
-                        arrival_s=float(actual_s[v] + transfer_s(self.model_bits, state.v2v_rate_bps[v, h])),
+                        arrival_s=float(actual_s[v] + transfer_s(self.model_bits, v2v_rate_bps[v, h])),
                         # eq. 8 / problem 13: the link must outlast the upload, and the head stops collecting
-                        deadline_s=float(min(state.link_lifetime_s[v, h], collect_s)),
+                        deadline_s=float(min(link_lifetime_s[v, h], collect_s)),
                     )
                 )
         info = {
@@ -280,12 +292,13 @@ class RoundEngine:
         return RoundPlan(round_index, tuple(sorted(plans, key=lambda p: p.vehicle_id))), info
 
     def _plan_vanilla(
-        self, round_index: int, state: RoundState, estimate_s: np.ndarray, actual_s: np.ndarray
+        self, round_index: int, state: RoundState, ids: np.ndarray, estimate_s: np.ndarray, actual_s: np.ndarray
     ) -> tuple[RoundPlan, dict]:
-        deadline_s = self._deadlines_s(state)
+        deadline_s = self._deadlines_s(state)[ids]
+        v2i_rate_bps = state.v2i_rate_bps[ids]
         tick = time.perf_counter()
         schedule = scheduling.select_direct_uploaders(
-            state.v2i_rate_bps,
+            v2i_rate_bps,
             deadline_s,
             estimate_s,
             self.model_bits,
@@ -296,10 +309,10 @@ class RoundEngine:
         plans = []
         for k in np.asarray(schedule.heads, dtype=np.int64):
             rbs = schedule.resource_blocks_of(int(k))
-            rate = state.v2i_rate_bps[k, list(rbs)].sum()
+            rate = v2i_rate_bps[k, list(rbs)].sum()
             plans.append(
                 VehiclePlan(
-                    vehicle_id=int(k),
+                    vehicle_id=int(ids[k]),
                     role="direct",
                     model_version=0,
                     resource_blocks=rbs,
@@ -308,8 +321,7 @@ class RoundEngine:
                     deadline_s=float(deadline_s[k]),
                 )
             )
-        info = {"schedule_seconds": schedule_seconds, "matching_seconds": 0.0, "matching_objective": 0.0,
-                "rb_used": rbs_used(plans)}
+        info = _no_schedule() | {"schedule_seconds": schedule_seconds, "rb_used": rbs_used(plans)}
         return RoundPlan(round_index, tuple(sorted(plans, key=lambda p: p.vehicle_id))), info
 
     # -- Step 5 -----------------------------------------------------------------
@@ -320,28 +332,31 @@ class RoundEngine:
             return False
         return round_index == cfg.clustering.round or self.state.cluster_next_round
 
-    def _plan_raw_round(self, round_index: int, state: RoundState, actual_s: np.ndarray) -> tuple[RoundPlan, dict]:
-        """Plan Step 5: a fraction of the vehicles upload raw updates of the global model to the MEC."""
+    def _plan_raw_round(
+        self, round_index: int, state: RoundState, ids: np.ndarray, actual_s: np.ndarray
+    ) -> tuple[RoundPlan, dict]:
+        """Plan Step 5: a fraction of the available vehicles upload raw updates of the global model."""
         cfg = self.config
-        count = max(2, int(np.ceil(cfg.clustering.fraction * cfg.run.vehicles)))
-        chosen = np.sort(rng(cfg.run.seed, "raw", round_index).choice(cfg.run.vehicles, size=min(count, cfg.run.vehicles), replace=False))
-        deadline_s = self._deadlines_s(state)[chosen]
-        arrival_s, block = slotted_direct_uploads(actual_s[chosen], state.v2i_rate_bps[chosen], deadline_s, self.model_bits)
+        count = min(len(ids), max(2, int(np.ceil(cfg.clustering.fraction * len(ids)))))
+        chosen = np.sort(rng(cfg.run.seed, "raw", round_index).choice(len(ids), size=count, replace=False))
+        vehicles = ids[chosen]
+        deadline_s = self._deadlines_s(state)[vehicles]
+        arrival_s, block = slotted_direct_uploads(
+            actual_s[chosen], state.v2i_rate_bps[vehicles], deadline_s, self.model_bits
+        )
         plans = tuple(
             VehiclePlan(
                 vehicle_id=int(k),
                 role="raw",
                 model_version=0,
                 resource_blocks=(int(block[i]),),
-                ready_s=float(actual_s[k]),
+                ready_s=float(actual_s[chosen[i]]),
                 arrival_s=float(arrival_s[i]),
                 deadline_s=float(deadline_s[i]),
             )
-            for i, k in enumerate(chosen)
+            for i, k in enumerate(vehicles)
         )
-        info = {"schedule_seconds": 0.0, "matching_seconds": 0.0, "matching_objective": 0.0,
-                "rb_used": rbs_used(plans)}
-        return RoundPlan(round_index, plans), info
+        return RoundPlan(round_index, plans), _no_schedule() | {"rb_used": rbs_used(plans)}
 
     # -- aggregation and bookkeeping ---------------------------------------------------
 
@@ -395,11 +410,13 @@ class RoundEngine:
         next_feedback: list[Feedback],
         clustering_round: bool,
     ) -> dict:
-        preferences = np.stack([f.preferences for f in next_feedback])
-        preferred = preferences.argmax(axis=1)
-        local = preferences[np.arange(len(preferred)), preferred]
-        trained = {k: loss for k, loss in outcome.train_loss.items()}
+        # preferred version of every vehicle that reported (−1: no report this round)
+        preferred = np.full(self.config.run.vehicles, -1, dtype=np.int64)
+        local = np.array([f.preferences.max() for f in next_feedback]) if next_feedback else np.full(1, np.nan)
+        for f in next_feedback:
+            preferred[f.vehicle_id] = int(f.preferences.argmax())
         samples = {f.vehicle_id: f.num_samples for f in next_feedback}
+        trained = {k: loss for k, loss in outcome.train_loss.items() if k in samples}
         weight = sum(samples[k] for k in trained)
         train_loss = sum(loss * samples[k] for k, loss in trained.items()) / weight if weight else float("nan")
         return {
@@ -424,6 +441,10 @@ class RoundEngine:
 
 
 TIMING_FIELDS = ("schedule_seconds", "matching_seconds", "wall_seconds")
+
+
+def _no_schedule() -> dict:
+    return {"schedule_seconds": 0.0, "matching_seconds": 0.0, "matching_objective": 0.0, "rb_used": 0}
 
 
 def rbs_used(plans: Sequence[VehiclePlan]) -> int:
