@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 from typing import Optional
 
@@ -11,7 +10,8 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from cvfl.common.config import ALGORITHMS, DATASETS, MODELS, SCENARIOS, Config, load_config
+from cvfl import cli_options as opt
+from cvfl.common.config import DATASETS, load_config
 from cvfl.common.errors import CvflError
 
 app = typer.Typer(
@@ -24,52 +24,36 @@ data_app = typer.Typer(help="Data sets: download MNIST / Fashion-MNIST into the 
 bench_app = typer.Typer(help="Benchmarks: matching solvers, scheduler, simulation overhead.", no_args_is_help=True)
 app.add_typer(data_app, name="data")
 app.add_typer(bench_app, name="bench")
+# -- sub-command modules register here (each owns its own file) --
+from cvfl.experiment_cli import experiment_app, report  # noqa: E402
+
+app.add_typer(experiment_app, name="experiment")
+app.command("report")(report)
+# -- end of sub-command modules --
 
 console = Console(stderr=True)
 out_console = Console()
 
-SET_HELP = "Override any config key, dotted (repeatable): --set radio.resource_blocks=3"
-
-
-def resolve_config(
-    config_file: Optional[Path],
-    overrides: Optional[list[str]],
-    **options,
-) -> Config:
-    """Return the config from file, flags and ``--set`` overrides (flags given as None are unset)."""
-    return load_config(config_file, overrides or [], **options)
-
 
 @app.command()
 def simulate(
-    scenario: Optional[str] = typer.Option(None, help=f"World: {' | '.join(SCENARIOS)} [default: freeway]"),
-    dataset: Optional[str] = typer.Option(None, help=f"Data set: {' | '.join(DATASETS)} [default: fmnist]"),
-    model: Optional[str] = typer.Option(None, help=f"Model: {' | '.join(MODELS)} [default: mlp]"),
-    algorithm: Optional[str] = typer.Option(None, help=f"{' | '.join(ALGORITHMS)} [default: cvfl]"),
-    shift: Optional[bool] = typer.Option(None, "--shift/--no-shift", help="Concept shift (label swaps per group)."),
-    rounds: Optional[int] = typer.Option(None, help="Communication rounds [default: 50]."),
-    vehicles: Optional[int] = typer.Option(None, help="Number of vehicles K [default: 30]."),
-    seed: Optional[int] = typer.Option(None, help="Seed of every random choice [default: 0]."),
-    data_dir: Optional[Path] = typer.Option(None, help="Directory with the IDX files of the data set."),
-    config: Optional[Path] = typer.Option(None, "--config", help="TOML config file (e.g. a run's config.toml)."),
-    set_: Optional[list[str]] = typer.Option(None, "--set", help=SET_HELP),
-    out: Path = typer.Option(Path("runs/latest"), help="Output directory: config.toml, metrics.jsonl, summary.json."),
+    scenario: opt.Scenario = None,
+    dataset: opt.Dataset = None,
+    model: opt.Model = None,
+    algorithm: opt.Algorithm = None,
+    shift: opt.Shift = None,
+    rounds: opt.Rounds = None,
+    vehicles: opt.Vehicles = None,
+    seed: opt.Seed = None,
+    data_dir: opt.DataDir = None,
+    config: opt.ConfigFile = None,
+    set_: opt.Set = None,
+    out: opt.Out = Path("runs/latest"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Run the CVFL process (or vanilla FL) in-process and write its metrics."""
-    cfg = resolve_config(
-        config,
-        set_,
-        scenario=scenario,
-        dataset=dataset,
-        model=model,
-        algorithm=algorithm,
-        shift=shift,
-        rounds=rounds,
-        vehicles=vehicles,
-        seed=seed,
-        data_dir=str(data_dir) if data_dir is not None else None,
-    )
+    cfg = opt.resolve(config, set_, data_dir, scenario=scenario, dataset=dataset, model=model, algorithm=algorithm,
+                      shift=shift, rounds=rounds, vehicles=vehicles, seed=seed)
     from cvfl.common.datasets import locate_dataset
     from cvfl.simulation import run_simulation
 
@@ -109,7 +93,7 @@ def print_summary(summary: dict, out: Path) -> None:
 @data_app.command("download")
 def data_download(
     name: str = typer.Argument(..., help=f"Data set: {' | '.join(DATASETS)}"),
-    cache_dir: Optional[Path] = typer.Option(None, help="Cache directory [default: $CVFL_DATA_DIR or ~/.cache/cvfl]."),
+    cache_dir: Optional[Path] = typer.Option(None, help="Cache directory Default: $CVFL_DATA_DIR or ~/.cache/cvfl.."),
     mirror: Optional[list[str]] = typer.Option(None, help="Base URL to try instead of the canonical ones (repeatable)."),
 ) -> None:
     """Download a data set's four IDX files (sha256-checked) into the cache."""
@@ -168,7 +152,7 @@ def bench_matching(
 def bench_simulate(
     rounds: int = typer.Option(50, help="Rounds of the freeway FMNIST-MLP run."),
     seed: int = typer.Option(0),
-    set_: Optional[list[str]] = typer.Option(None, "--set", help=SET_HELP),
+    set_: opt.Set = None,
 ) -> None:
     """Compare a cvfl simulate run with a plain PyTorch loop doing the same SGD steps and evaluations."""
     from cvfl.bench.overhead import run_overhead_bench
@@ -185,22 +169,7 @@ def bench_simulate(
 
 def main() -> None:
     """Entry point: one clear line and a non-zero exit on bad input, never a traceback."""
-    try:
-        app(standalone_mode=False)
-    except typer.Exit as exc:
-        sys.exit(exc.exit_code)
-    except typer.Abort:
-        console.print("aborted")
-        sys.exit(130)
-    except typer.TyperException as exc:  # usage errors of typer's (vendored) click
-        print(f"cvfl: error: {exc.format_message()}", file=sys.stderr)
-        sys.exit(2)
-    except CvflError as exc:
-        print(f"cvfl: error: {exc}", file=sys.stderr)
-        sys.exit(2)
-    except KeyboardInterrupt:
-        console.print("interrupted")
-        sys.exit(130)
+    opt.run_app(app, "cvfl")
 
 
 if __name__ == "__main__":

@@ -128,19 +128,40 @@ class GroupTestEvaluator:
         return float(np.mean(scores))
 
 
-def build_simulation(config: Config) -> tuple[RoundEngine, LocalFleet]:
-    """Return the engine and in-process fleet for ``config`` (everything seeded)."""
+@dataclass
+class RunSetup:
+    """What every transport's server side needs: the task, population, model and evaluator."""
+
+    task: Task
+    population: Population
+    model: torch.nn.Module
+    initial_params: np.ndarray
+    model_bits: int
+    evaluator: GroupTestEvaluator
+
+
+def prepare_run(config: Config) -> RunSetup:
+    """Return the seeded task, population and initial model of ``config``."""
     seed_everything(config.run.seed)
     torch.set_num_threads(config.training.threads)
     task = load_task(config)
     population = make_population(config, task)
     model = task.build_model()
-    initial = get_flat(model)
-    agents = [VehicleAgent(v, task, config.training, config.run.seed) for v in population.vehicles]
-    fleet = LocalFleet(agents, model)
     bits = config.radio.model_size_bits or serialized_size_bits(model)
-    engine = RoundEngine(config, make_world(config), fleet, initial, bits, GroupTestEvaluator(task, population, model))
-    return engine, fleet
+    return RunSetup(task, population, model, get_flat(model), bits, GroupTestEvaluator(task, population, model))
+
+
+def build_engine(config: Config, setup: RunSetup, fleet) -> RoundEngine:
+    """Return the round engine of ``config`` driving ``fleet``."""
+    return RoundEngine(config, make_world(config), fleet, setup.initial_params, setup.model_bits, setup.evaluator)
+
+
+def build_simulation(config: Config) -> tuple[RoundEngine, LocalFleet]:
+    """Return the engine and in-process fleet for ``config`` (everything seeded)."""
+    setup = prepare_run(config)
+    agents = [VehicleAgent(v, setup.task, config.training, config.run.seed) for v in setup.population.vehicles]
+    fleet = LocalFleet(agents, setup.model)
+    return build_engine(config, setup, fleet), fleet
 
 
 def summarize(history: Sequence[dict], wall_seconds: float) -> dict:
@@ -163,12 +184,19 @@ def run_simulation(
     config: Config, out_dir: str | Path | None = None, on_round: Callable[[dict], None] | None = None
 ) -> tuple[list[dict], dict]:
     """Run ``config`` in-process; return (metrics per round, summary) and write them to ``out_dir``."""
+    engine, _ = build_simulation(config)
+    return run_engine(engine, config, out_dir, on_round)
+
+
+def run_engine(
+    engine: RoundEngine, config: Config, out_dir: str | Path | None = None, on_round: Callable[[dict], None] | None = None
+) -> tuple[list[dict], dict]:
+    """Run ``engine`` to the end; return (metrics per round, summary) and write the run's outputs."""
     started = time.perf_counter()
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         dump_config(config, out / "config.toml")
-    engine, _ = build_simulation(config)
     metrics_file = open(out / "metrics.jsonl", "w") if out is not None else None
     try:
         def record(metrics: dict) -> None:

@@ -133,6 +133,15 @@ class DiversityConfig:
 
 
 @dataclass
+class NetworkConfig:
+    """The networked transport (``cvfl-server`` / ``cvfl-vehicle``); ignored in-process."""
+
+    grace_s: float = 30.0  # wall-clock slack of every wait (feedback, uploads); a head waits half
+    join_timeout_s: float = 300.0  # how long the server waits for --vehicles to join
+    max_message_bytes: int = 4 * 1024 * 1024  # gRPC message limit; larger tensors are chunked
+
+
+@dataclass
 class Config:
     """The whole run configuration."""
 
@@ -144,6 +153,7 @@ class Config:
     training: TrainingConfig = field(default_factory=TrainingConfig)
     data: DataConfig = field(default_factory=DataConfig)
     diversity: DiversityConfig = field(default_factory=DiversityConfig)
+    network: NetworkConfig = field(default_factory=NetworkConfig)
 
     @property
     def clustering_active(self) -> bool:
@@ -203,6 +213,9 @@ _MINIMUM = {
     ("diversity", "gamma_diversity"): (0, True),
     ("diversity", "gamma_size"): (0, True),
     ("diversity", "gamma_age"): (0, True),
+    ("network", "grace_s"): (0, False),
+    ("network", "join_timeout_s"): (0, False),
+    ("network", "max_message_bytes"): (1024, True),
 }
 
 
@@ -289,6 +302,24 @@ def validate(config: Config) -> Config:
     return config
 
 
+def loads_config(text: str) -> Config:
+    """Return the config described by a TOML string (e.g. a run's ``config.toml`` sent over the wire)."""
+    try:
+        tree = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config is not valid TOML: {exc}") from None
+    return validate(_apply_tree(Config(), tree, "config"))
+
+
+def _apply_tree(config: Config, tree: dict, origin: str) -> Config:
+    for section_name, table in tree.items():
+        if not isinstance(table, dict):
+            raise ConfigError(f"{origin}: top-level key {section_name!r} must be a [section] table")
+        for key, value in table.items():
+            _set(config, f"{section_name}.{key}", value)
+    return config
+
+
 def load_config(
     path: str | Path | None = None,
     overrides: list[str] | None = None,
@@ -307,11 +338,7 @@ def load_config(
             tree = tomllib.loads(path.read_text())
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
             raise ConfigError(f"config file {str(path)!r} is not valid TOML: {exc}") from None
-        for section_name, table in tree.items():
-            if not isinstance(table, dict):
-                raise ConfigError(f"{path}: top-level key {section_name!r} must be a [section] table")
-            for key, value in table.items():
-                _set(config, f"{section_name}.{key}", value)
+        _apply_tree(config, tree, str(path))
     for key, value in options.items():
         if value is not None:
             _set(config, f"run.{key}", value)
@@ -325,9 +352,14 @@ def to_dict(config: Config) -> dict[str, dict[str, Any]]:
     return dataclasses.asdict(config)
 
 
+def dumps_config(config: Config) -> str:
+    """Return the fully resolved config as TOML text."""
+    return tomli_w.dumps(to_dict(config))
+
+
 def dump_config(config: Config, path: str | Path) -> None:
     """Write the fully resolved config as TOML, loadable again with ``--config``."""
-    Path(path).write_text(tomli_w.dumps(to_dict(config)))
+    Path(path).write_text(dumps_config(config))
 
 
 def config_keys() -> list[str]:

@@ -1,8 +1,80 @@
-"""`cvfl-server`: the networked server process (see the networked-transport issue)."""
+"""``cvfl-server``: the MEC server process. Serves at once; runs the rounds once vehicles joined."""
 
+from __future__ import annotations
+
+import json
+import logging
 import sys
+from pathlib import Path
+
+import typer
+
+from cvfl import cli_options as opt
+from cvfl.common.config import dumps_config
+from cvfl.common.errors import CvflError
+
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False,
+                  help="The MEC server: publishes the task, schedules, matches, aggregates.")
+
+
+@app.command()
+def serve(
+    listen: str = typer.Option("0.0.0.0:50051", help="HOST:PORT to serve gRPC on (port 0: any free port)."),
+    scenario: opt.Scenario = None,
+    dataset: opt.Dataset = None,
+    model: opt.Model = None,
+    algorithm: opt.Algorithm = None,
+    shift: opt.Shift = None,
+    rounds: opt.Rounds = None,
+    vehicles: opt.Vehicles = None,
+    seed: opt.Seed = None,
+    data_dir: opt.DataDir = None,
+    config: opt.ConfigFile = None,
+    set_: opt.Set = None,
+    out: opt.Out = Path("runs/server"),
+    events: bool = typer.Option(False, help="Print one JSON line per event on stdout (for cvfl launch)."),
+    log_level: str = typer.Option("WARNING", help="Python logging level."),
+) -> None:
+    """Run the CVFL round engine against remote cvfl-vehicle processes (waits for --vehicles to join)."""
+    logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(name)s %(message)s", stream=sys.stderr)
+    cfg = opt.resolve(config, set_, data_dir, scenario=scenario, dataset=dataset, model=model, algorithm=algorithm,
+                      shift=shift, rounds=rounds, vehicles=vehicles, seed=seed)
+    from cvfl.server.service import RemoteFleet, serve as start
+    from cvfl.simulation import build_engine, prepare_run, run_engine
+
+    setup = prepare_run(cfg)
+    fleet = RemoteFleet(dumps_config(cfg), len(setup.initial_params), setup.task.num_classes, cfg.run.vehicles,
+                        cfg.network.grace_s, cfg.network.max_message_bytes)
+    try:
+        server, port = start(fleet, listen, cfg.network.max_message_bytes)
+    except (OSError, RuntimeError) as exc:
+        raise CvflError(f"cannot listen on {listen}: {exc}") from None
+    host = listen.rsplit(":", 1)[0]
+    emit = _emitter(events)
+    emit({"event": "listening", "address": f"{host}:{port}"}, f"cvfl-server listening on {host}:{port}; "
+         f"waiting for {cfg.run.vehicles} vehicles")
+    try:
+        joined = fleet.wait_for_vehicles(cfg.run.vehicles, cfg.network.join_timeout_s)
+        if not joined:
+            raise CvflError(f"no vehicle joined within network.join_timeout_s = {cfg.network.join_timeout_s} s")
+        emit({"event": "started", "vehicles": len(joined)}, f"{len(joined)} vehicles connected; starting")
+        engine = build_engine(cfg, setup, fleet)
+        history, summary = run_engine(engine, cfg, out, lambda m: emit(
+            {"event": "round", "metrics": m},
+            f"round {m['round']}/{cfg.run.rounds}: test_accuracy {m['test_accuracy']:.4f}, heads {m['n_cluster_heads']}, "
+            f"participants {m['n_participants']}, lost {m['n_lost']}"))
+        emit({"event": "done", "summary": summary}, f"done: final test_accuracy {summary['final_test_accuracy']:.4f}; outputs in {out}/")
+    finally:
+        fleet.shutdown()
+        server.stop(grace=2.0).wait()
+
+
+def _emitter(events: bool):
+    def emit(event: dict, text: str) -> None:
+        print(json.dumps(event) if events else text, flush=True)
+
+    return emit
 
 
 def main() -> None:
-    print("cvfl-server: not yet — the networked transport is not built yet; use `cvfl simulate`", file=sys.stderr)
-    sys.exit(2)
+    opt.run_app(app, "cvfl-server")

@@ -424,6 +424,10 @@ class RoundEngine:
             "algorithm": self.config.run.algorithm,
             "clustering_round": clustering_round,
             "n_model_versions": len(self.state.versions),
+            "cluster_heads": [p.vehicle_id for p in plan.by_role("head")],
+            "members": [[p.vehicle_id, p.head_id] for p in plan.by_role("member")],
+            # who uploaded to the MEC, carrying whose training: [sender, [contributors]]
+            "uploads": [[r.sender_id, list(r.contributors)] for r in outcome.received],
             "n_cluster_heads": len(plan.by_role("head")),
             "n_members": len(plan.by_role("member")),
             "n_participants": sum(len(r.contributors) for r in outcome.received),

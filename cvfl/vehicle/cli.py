@@ -1,8 +1,40 @@
-"""`cvfl-vehicle`: the networked vehicle process (see the networked-transport issue)."""
+"""``cvfl-vehicle``: a vehicle agent process (and, when elected, a cluster-head's V2V service)."""
 
+from __future__ import annotations
+
+import logging
 import sys
+from typing import Optional
+
+import grpc
+import typer
+
+from cvfl import cli_options as opt
+from cvfl.common.errors import CvflError
+
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False,
+                  help="A vehicle: joins the MEC server, trains, evaluates, serves V2V as cluster-head.")
+
+
+@app.command()
+def run(
+    server: str = typer.Option(..., help="HOST:PORT of the cvfl-server."),
+    vehicle_id: int = typer.Option(..., help="This vehicle's id, 0 … K−1."),
+    v2v_listen: str = typer.Option("127.0.0.1:0", help="HOST:PORT for this vehicle's V2V service (port 0: any)."),
+    v2v_advertise: Optional[str] = typer.Option(None, help="HOST:PORT other vehicles use to reach it (default: --v2v-listen's host)."),
+    data_dir: opt.DataDir = None,
+    log_level: str = typer.Option("WARNING", help="Python logging level."),
+) -> None:
+    """Join the server, then follow its instructions until it shuts the run down."""
+    logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(name)s %(message)s", stream=sys.stderr)
+    from cvfl.vehicle.client import VehicleProcess
+
+    process = VehicleProcess(server, vehicle_id, v2v_listen, v2v_advertise, str(data_dir) if data_dir else None)
+    try:
+        process.run()
+    except grpc.RpcError as exc:
+        raise CvflError(f"server {server}: {exc.code().name} {exc.details()}") from None
 
 
 def main() -> None:
-    print("cvfl-vehicle: not yet — the networked transport is not built yet; use `cvfl simulate`", file=sys.stderr)
-    sys.exit(2)
+    opt.run_app(app, "cvfl-vehicle")

@@ -1,0 +1,51 @@
+"""Command-line options shared by ``cvfl simulate``, ``cvfl launch`` and ``cvfl-server``."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from cvfl.common.config import ALGORITHMS, DATASETS, MODELS, SCENARIOS, Config, load_config
+from cvfl.common.errors import CvflError
+
+Scenario = Annotated[Optional[str], typer.Option(help=f"World: {' | '.join(SCENARIOS)} Default: freeway.")]
+Dataset = Annotated[Optional[str], typer.Option(help=f"Data set: {' | '.join(DATASETS)} Default: fmnist.")]
+Model = Annotated[Optional[str], typer.Option(help=f"Model: {' | '.join(MODELS)} Default: mlp.")]
+Algorithm = Annotated[Optional[str], typer.Option(help=f"{' | '.join(ALGORITHMS)} Default: cvfl.")]
+Shift = Annotated[Optional[bool], typer.Option("--shift/--no-shift", help="Concept shift (label swaps per group).")]
+Rounds = Annotated[Optional[int], typer.Option(help="Communication rounds Default: 50..")]
+Vehicles = Annotated[Optional[int], typer.Option(help="Number of vehicles K Default: 30..")]
+Seed = Annotated[Optional[int], typer.Option(help="Seed of every random choice Default: 0..")]
+DataDir = Annotated[Optional[Path], typer.Option(help="Directory with the IDX files of the data set.")]
+ConfigFile = Annotated[Optional[Path], typer.Option("--config", help="TOML config file (e.g. a run's config.toml).")]
+Set = Annotated[
+    Optional[list[str]], typer.Option("--set", help="Override any config key, dotted (repeatable): --set radio.resource_blocks=3")
+]
+Out = Annotated[Path, typer.Option(help="Output directory: config.toml, metrics.jsonl, summary.json.")]
+
+
+def resolve(config: Optional[Path], overrides: Optional[list[str]], data_dir: Optional[Path], **run_options) -> Config:
+    """Return the config from file, flags and ``--set`` overrides (flags given as None are unset)."""
+    if data_dir is not None:
+        run_options["data_dir"] = str(data_dir)
+    return load_config(config, overrides or [], **run_options)
+
+
+def run_app(app: typer.Typer, prog: str) -> None:
+    """Run a typer app: one clear line and a non-zero exit on bad input, never a traceback."""
+    try:
+        app(standalone_mode=False, prog_name=prog)
+    except typer.Exit as exc:
+        sys.exit(exc.exit_code)
+    except (typer.Abort, KeyboardInterrupt):
+        print(f"{prog}: interrupted", file=sys.stderr)
+        sys.exit(130)
+    except typer.TyperException as exc:  # usage errors of typer's (vendored) click
+        print(f"{prog}: error: {exc.format_message()}", file=sys.stderr)
+        sys.exit(2)
+    except CvflError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        sys.exit(2)

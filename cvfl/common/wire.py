@@ -1,0 +1,163 @@
+"""What both ends of the gRPC transport share: the protocol version, raw-bytes handlers,
+update and tensor streams. Protobuf types stop here and in the two service modules;
+the engine and the agents only see numpy arrays and dataclasses.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Iterable, Iterator
+
+import grpc
+import numpy as np
+from google.protobuf.message import DecodeError, Message
+
+from cvfl.common.codec import CodecError, from_wire, split_chunks, to_wire
+from cvfl.v1 import cvfl_pb2 as pb
+
+PROTOCOL_VERSION = 1
+log = logging.getLogger("cvfl.wire")
+
+
+class Rejected(Exception):
+    """A request the receiver refuses; becomes a gRPC status with this detail."""
+
+    def __init__(self, code: grpc.StatusCode, detail: str) -> None:
+        super().__init__(detail)
+        self.code = code
+        self.detail = detail
+
+
+def channel_options(max_message_bytes: int) -> list[tuple[str, int]]:
+    """Return the gRPC options that set the message limit on both directions."""
+    return [("grpc.max_send_message_length", max_message_bytes), ("grpc.max_receive_message_length", max_message_bytes)]
+
+
+def check_protocol(version: int, peer: str) -> None:
+    """Raise Rejected unless ``version`` is the protocol this process speaks."""
+    if version != PROTOCOL_VERSION:
+        raise Rejected(
+            grpc.StatusCode.FAILED_PRECONDITION,
+            f"{peer} speaks cvfl protocol v{version}, this process speaks v{PROTOCOL_VERSION}: "
+            "run the same cvfl release on every host",
+        )
+
+
+def parse(message_type: type[Message], raw: bytes) -> Message:
+    """Return ``raw`` decoded as ``message_type``; Rejected(INVALID_ARGUMENT) if it cannot be."""
+    try:
+        return message_type.FromString(raw)
+    except DecodeError as exc:
+        raise Rejected(
+            grpc.StatusCode.INVALID_ARGUMENT,
+            f"request is not a valid {message_type.DESCRIPTOR.full_name} message ({exc})",
+        ) from None
+
+
+def _abort(context: grpc.ServicerContext, exc: Rejected) -> None:
+    log.info("refused %s: %s", exc.code.name, exc.detail)
+    context.abort(exc.code, exc.detail)
+
+
+def unary(handler: Callable, reply_type: type[Message]) -> grpc.RpcMethodHandler:
+    """Return a unary handler that receives raw bytes, so undecodable requests get our message."""
+
+    def call(raw: bytes, context: grpc.ServicerContext):
+        try:
+            return handler(raw, context)
+        except Rejected as exc:
+            _abort(context, exc)
+
+    return grpc.unary_unary_rpc_method_handler(call, response_serializer=reply_type.SerializeToString)
+
+
+def client_stream(handler: Callable, reply_type: type[Message]) -> grpc.RpcMethodHandler:
+    def call(raw_iterator: Iterator[bytes], context: grpc.ServicerContext):
+        try:
+            return handler(raw_iterator, context)
+        except Rejected as exc:
+            _abort(context, exc)
+
+    return grpc.stream_unary_rpc_method_handler(call, response_serializer=reply_type.SerializeToString)
+
+
+def server_stream(handler: Callable, reply_type: type[Message]) -> grpc.RpcMethodHandler:
+    def call(raw: bytes, context: grpc.ServicerContext):
+        try:
+            yield from handler(raw, context)
+        except Rejected as exc:
+            _abort(context, exc)
+
+    return grpc.unary_stream_rpc_method_handler(call, response_serializer=reply_type.SerializeToString)
+
+
+# -- updates ----------------------------------------------------------------------
+
+
+def update_chunks(header: pb.UpdateHeader, delta: np.ndarray) -> Iterator[pb.UpdateChunk]:
+    """Yield an update as a stream of chunks, the header (with the tensor's dtype and shape) first."""
+    dtype, shape, data = to_wire(delta)
+    header.tensor.CopyFrom(pb.TensorHeader(dtype=dtype, shape=shape))
+    for i, piece in enumerate(split_chunks(data)):
+        yield pb.UpdateChunk(header=header, data=piece) if i == 0 else pb.UpdateChunk(data=piece)
+
+
+def read_update(
+    raw_iterator: Iterable[bytes], num_parameters: int, max_bytes: int
+) -> tuple[pb.UpdateHeader, Callable[[], np.ndarray]]:
+    """Return the header of a streamed update and a function that reads and validates its tensor.
+
+    The caller checks the header (round, sender, duplicates) before paying for the data.
+    """
+    iterator = iter(raw_iterator)
+    try:
+        first = parse(pb.UpdateChunk, next(iterator))
+    except StopIteration:
+        raise Rejected(grpc.StatusCode.INVALID_ARGUMENT, "empty update stream: send a header chunk first") from None
+    if not first.HasField("header"):
+        raise Rejected(grpc.StatusCode.INVALID_ARGUMENT, "the first chunk of an update must carry its header")
+    header = first.header
+
+    def pieces() -> Iterator[bytes]:
+        yield first.data
+        for raw in iterator:
+            chunk = parse(pb.UpdateChunk, raw)
+            if chunk.HasField("header"):
+                raise Rejected(grpc.StatusCode.INVALID_ARGUMENT, "only the first chunk of an update may carry a header")
+            yield chunk.data
+
+    def tensor() -> np.ndarray:
+        try:
+            return from_wire(
+                header.tensor.dtype, header.tensor.shape, pieces(),
+                expected_shape=(num_parameters,), max_bytes=max_bytes,
+            )
+        except CodecError as exc:
+            raise Rejected(grpc.StatusCode.INVALID_ARGUMENT, f"update from vehicle {header.vehicle_id}: {exc}") from None
+
+    return header, tensor
+
+
+# -- model parameters ---------------------------------------------------------------
+
+
+def tensor_chunks(array: np.ndarray) -> Iterator[pb.TensorChunk]:
+    """Yield a tensor as chunks, the header first."""
+    dtype, shape, data = to_wire(array)
+    for i, piece in enumerate(split_chunks(data)):
+        header = pb.TensorHeader(dtype=dtype, shape=shape) if i == 0 else None
+        yield pb.TensorChunk(header=header, data=piece)
+
+
+def read_tensor(chunks: Iterable[pb.TensorChunk], num_parameters: int) -> np.ndarray:
+    """Return the tensor carried by a stream of TensorChunk messages (validated)."""
+    iterator = iter(chunks)
+    first = next(iterator)
+    pieces = (c.data for c in iterator)
+    return from_wire(first.header.dtype, first.header.shape, _prepend(first.data, pieces),
+                     expected_shape=(num_parameters,))
+
+
+def _prepend(first: bytes, rest: Iterable[bytes]) -> Iterator[bytes]:
+    yield first
+    yield from rest

@@ -1,0 +1,310 @@
+"""The MEC server's gRPC service, and the :class:`RemoteFleet` through which the engine uses it.
+
+Vehicles subscribe to a stream of instructions (no polling): Step 1 asks every
+connected vehicle to evaluate the model versions and report feedback; a TRAIN
+instruction carries each planned vehicle's own plan. Every wait has a deadline
+(``network.grace_s``), so a silent, slow or vanished vehicle never stalls a round.
+The server decides what is on time from the emulated timeline it planned; it does
+not trust a sender's claims about itself.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+
+import grpc
+import numpy as np
+
+from cvfl.common.aggregation import Update
+from cvfl.common.wire import (
+    PROTOCOL_VERSION,
+    Rejected,
+    check_protocol,
+    client_stream,
+    parse,
+    read_update,
+    server_stream,
+    tensor_chunks,
+    unary,
+)
+from cvfl.server.engine import Feedback, Received, RoundOutcome, RoundPlan, VehiclePlan
+from cvfl.server.timeline import on_time
+from cvfl.v1 import cvfl_pb2 as pb
+
+log = logging.getLogger("cvfl.server")
+UPLOADING_ROLES = ("head", "direct", "raw")
+
+
+@dataclass
+class VehicleLink:
+    """A joined vehicle: where its V2V service listens, and its instruction queue."""
+
+    vehicle_id: int
+    v2v_address: str
+    instructions: queue.Queue = field(default_factory=queue.Queue)
+    connected: bool = False
+
+
+class RemoteFleet:
+    """The engine's Fleet over gRPC: the MEC service and the waits of each round."""
+
+    def __init__(self, config_toml: str, num_parameters: int, num_classes: int, vehicles: int,
+                 grace_s: float, max_message_bytes: int) -> None:
+        self.config_toml = config_toml
+        self.num_parameters = num_parameters
+        self.num_classes = num_classes
+        self.max_vehicles = vehicles
+        self.grace_s = grace_s
+        self.max_bytes = max_message_bytes
+        self._cond = threading.Condition()
+        self.links: dict[int, VehicleLink] = {}
+        self.round = 0
+        self.phase = "idle"  # "feedback" | "train"
+        self.versions: list[np.ndarray] = []
+        self.feedbacks: dict[int, Feedback] = {}
+        self.samples: dict[int, int] = {}  # from Step 1, used to check head sample totals
+        self.plans: dict[int, VehiclePlan] = {}
+        self.received: dict[int, Received] = {}
+        self.refused: set[int] = set()
+        self.losses: dict[int, float] = {}
+
+    # -- gRPC -----------------------------------------------------------------
+
+    def handlers(self) -> list[grpc.GenericRpcHandler]:
+        return [grpc.method_handlers_generic_handler("cvfl.v1.Mec", {
+            "Join": unary(self._join, pb.JoinReply),
+            "Subscribe": server_stream(self._subscribe, pb.Instruction),
+            "FetchModel": server_stream(self._fetch_model, pb.TensorChunk),
+            "ReportFeedback": unary(self._report_feedback, pb.Ack),
+            "Upload": client_stream(self._upload, pb.Ack),
+        })]
+
+    def _known(self, vehicle_id: int) -> VehicleLink:
+        link = self.links.get(vehicle_id)
+        if link is None:
+            raise Rejected(grpc.StatusCode.NOT_FOUND, f"unknown vehicle id {vehicle_id}: call Join first")
+        return link
+
+    def _join(self, raw: bytes, context) -> pb.JoinReply:
+        request = parse(pb.JoinRequest, raw)
+        check_protocol(request.protocol_version, f"vehicle {request.vehicle_id}")
+        if not 0 <= request.vehicle_id < self.max_vehicles:
+            raise Rejected(grpc.StatusCode.INVALID_ARGUMENT,
+                           f"vehicle id {request.vehicle_id} is out of range: this run has ids 0..{self.max_vehicles - 1}")
+        if not request.v2v_address:
+            raise Rejected(grpc.StatusCode.INVALID_ARGUMENT, "join needs the vehicle's V2V address (host:port)")
+        with self._cond:
+            old = self.links.get(request.vehicle_id)
+            if old is not None:
+                old.instructions.put(None)  # end a previous incarnation's subscription
+            self.links[request.vehicle_id] = VehicleLink(request.vehicle_id, request.v2v_address)
+            self._cond.notify_all()
+        log.info("vehicle %d joined (V2V at %s)", request.vehicle_id, request.v2v_address)
+        return pb.JoinReply(protocol_version=PROTOCOL_VERSION, config_toml=self.config_toml,
+                            num_parameters=self.num_parameters)
+
+    def _subscribe(self, raw: bytes, context) -> Iterator[pb.Instruction]:
+        request = parse(pb.SubscribeRequest, raw)
+        check_protocol(request.protocol_version, f"vehicle {request.vehicle_id}")
+        with self._cond:
+            link = self._known(request.vehicle_id)
+            link.connected = True
+            self._cond.notify_all()
+        # When the stream ends (vehicle gone), wake the queue so this thread returns.
+        context.add_callback(lambda: link.instructions.put(None))
+        try:
+            while True:
+                instruction = link.instructions.get()
+                if instruction is None:
+                    return
+                yield instruction
+                if instruction.kind == pb.Instruction.SHUTDOWN:
+                    return
+        finally:
+            with self._cond:
+                link.connected = False
+                self._cond.notify_all()
+            log.info("vehicle %d disconnected", link.vehicle_id)
+
+    def _fetch_model(self, raw: bytes, context) -> Iterator[pb.TensorChunk]:
+        request = parse(pb.FetchModelRequest, raw)
+        check_protocol(request.protocol_version, "vehicle")
+        with self._cond:
+            self._check_round(request.round)
+            if not 0 <= request.model_version < len(self.versions):
+                raise Rejected(grpc.StatusCode.NOT_FOUND,
+                               f"model version {request.model_version} does not exist (round {self.round} has {len(self.versions)})")
+            params = self.versions[request.model_version]
+        yield from tensor_chunks(params)
+
+    def _check_round(self, round_index: int) -> None:
+        if round_index < self.round:
+            raise Rejected(grpc.StatusCode.FAILED_PRECONDITION, f"stale round {round_index}: the server is in round {self.round}")
+        if round_index > self.round:
+            raise Rejected(grpc.StatusCode.FAILED_PRECONDITION, f"future round {round_index}: the server is in round {self.round}")
+
+    def _report_feedback(self, raw: bytes, context) -> pb.Ack:
+        request = parse(pb.Feedback, raw)
+        check_protocol(request.protocol_version, f"vehicle {request.vehicle_id}")
+        with self._cond:
+            self._known(request.vehicle_id)
+            self._check_round(request.round)
+            if self.phase != "feedback":
+                raise Rejected(grpc.StatusCode.FAILED_PRECONDITION, f"round {self.round} is not collecting feedback now")
+            if request.vehicle_id in self.feedbacks:
+                raise Rejected(grpc.StatusCode.ALREADY_EXISTS, f"vehicle {request.vehicle_id} already reported for round {request.round}")
+            preferences = np.array(request.preferences, dtype=np.float64)
+            if preferences.shape != (len(self.versions),) or not np.all((preferences >= 0) & (preferences <= 1)):
+                raise Rejected(grpc.StatusCode.INVALID_ARGUMENT,
+                               f"feedback needs one accuracy in [0, 1] per model version ({len(self.versions)}), got {list(request.preferences)}")
+            histogram = np.array(request.label_histogram, dtype=np.int64)
+            if histogram.shape != (self.num_classes,) or (histogram < 0).any() or histogram.sum() != request.num_samples or request.num_samples <= 0:
+                raise Rejected(grpc.StatusCode.INVALID_ARGUMENT,
+                               f"feedback needs a label histogram of {self.num_classes} non-negative counts summing to num_samples > 0")
+            if not np.isfinite(request.batch_seconds) or request.batch_seconds < 0:
+                raise Rejected(grpc.StatusCode.INVALID_ARGUMENT, f"batch_seconds must be ≥ 0, got {request.batch_seconds}")
+            self.feedbacks[request.vehicle_id] = Feedback(
+                request.vehicle_id, int(request.num_samples), histogram, float(request.batch_seconds), preferences)
+            self.samples[request.vehicle_id] = int(request.num_samples)
+            self._cond.notify_all()
+        return pb.Ack(detail="feedback recorded")
+
+    def _upload(self, raw_iterator, context) -> pb.Ack:
+        header, read_tensor = read_update(raw_iterator, self.num_parameters, self.max_bytes)
+        sender = header.vehicle_id
+        check_protocol(header.protocol_version, f"vehicle {sender}")
+        with self._cond:
+            self._known(sender)
+            self._check_round(header.round)
+            if self.phase != "train":
+                raise Rejected(grpc.StatusCode.FAILED_PRECONDITION,
+                               f"round {header.round} is not collecting uploads now (closed or not started)")
+            plan = self.plans.get(sender)
+            if plan is None or plan.role not in UPLOADING_ROLES:
+                role = plan.role if plan is not None else "not scheduled"
+                hint = ": members send their update to their cluster-head's V2V service" if role == "member" else ""
+                raise Rejected(grpc.StatusCode.FAILED_PRECONDITION,
+                               f"vehicle {sender} has no upload to the MEC in round {header.round} (role: {role}){hint}")
+            if sender in self.received or sender in self.refused:
+                raise Rejected(grpc.StatusCode.ALREADY_EXISTS, f"vehicle {sender} already uploaded in round {header.round}")
+            if header.model_version != plan.model_version:
+                raise Rejected(grpc.StatusCode.INVALID_ARGUMENT,
+                               f"vehicle {sender} was planned to train model version {plan.model_version}, sent {header.model_version}")
+            contributors = tuple(header.contributors)
+            self._check_contributors(plan, contributors, header.num_samples)
+        delta = read_tensor()  # outside the lock: the data may be large
+        with self._cond:
+            if sender in self.received or sender in self.refused or self.plans.get(sender) is not plan:
+                raise Rejected(grpc.StatusCode.ALREADY_EXISTS, f"vehicle {sender} already uploaded in round {header.round}")
+            if not on_time(plan.arrival_s, plan.deadline_s):
+                self.refused.add(sender)
+                self._cond.notify_all()
+                raise Rejected(grpc.StatusCode.DEADLINE_EXCEEDED,
+                               f"deadline missed: vehicle {sender}'s upload arrives at emulated {plan.arrival_s:.3f} s, "
+                               f"after its deadline {plan.deadline_s:.3f} s")
+            self.received[sender] = Received(sender, Update(delta, int(header.num_samples), plan.model_version), contributors)
+            self.losses[sender] = float(header.train_loss)
+            self.losses.update(zip(header.member_losses_ids, header.member_losses))
+            self._cond.notify_all()
+        return pb.Ack(detail=f"update of {len(contributors)} vehicle(s) received")
+
+    def _check_contributors(self, plan: VehiclePlan, contributors: tuple[int, ...], num_samples: int) -> None:
+        allowed = {plan.vehicle_id, *plan.members}
+        if not contributors or contributors[0] != plan.vehicle_id or len(set(contributors)) != len(contributors) \
+                or not set(contributors) <= allowed:
+            raise Rejected(grpc.StatusCode.INVALID_ARGUMENT,
+                           f"contributors {list(contributors)} must start with the sender {plan.vehicle_id} and "
+                           f"name only its planned members {sorted(plan.members)}")
+        expected = sum(self.samples.get(c, 0) for c in contributors)
+        if num_samples != expected:
+            raise Rejected(grpc.StatusCode.INVALID_ARGUMENT,
+                           f"num_samples {num_samples} is not the contributors' total {expected} (from their Step 1 feedback)")
+
+    # -- the engine's side (Fleet) ------------------------------------------------
+
+    def wait_for_vehicles(self, count: int, timeout_s: float) -> list[int]:
+        """Return the ids of connected vehicles once ``count`` are connected or the timeout passes."""
+        with self._cond:
+            self._cond.wait_for(lambda: len(self._connected()) >= count, timeout=timeout_s)
+            return self._connected()
+
+    def _connected(self) -> list[int]:
+        return sorted(k for k, link in self.links.items() if link.connected)
+
+    def feedback(self, round_index: int, versions: Sequence[np.ndarray]) -> list[Feedback]:
+        with self._cond:
+            self.round, self.phase = round_index, "feedback"
+            self.versions = [np.asarray(v, dtype=np.float32) for v in versions]
+            self.feedbacks = {}
+            targets = self._connected()
+            for k in targets:
+                self.links[k].instructions.put(pb.Instruction(kind=pb.Instruction.EVALUATE, round=round_index,
+                                                              num_versions=len(versions)))
+            done = lambda: all(k in self.feedbacks or not self.links[k].connected for k in targets)  # noqa: E731
+            self._cond.wait_for(done, timeout=self.grace_s)
+            self.phase = "idle"
+            return [self.feedbacks[k] for k in sorted(self.feedbacks)]
+
+    def execute(self, plan: RoundPlan, versions: Sequence[np.ndarray]) -> RoundOutcome:
+        with self._cond:
+            self.round, self.phase = plan.round_index, "train"
+            self.versions = [np.asarray(v, dtype=np.float32) for v in versions]
+            self.plans = {p.vehicle_id: p for p in plan.vehicles}
+            self.received, self.refused, self.losses = {}, set(), {}
+            for p in plan.vehicles:
+                link = self.links.get(p.vehicle_id)
+                if link is not None and link.connected:
+                    link.instructions.put(pb.Instruction(kind=pb.Instruction.TRAIN, round=plan.round_index,
+                                                         plan=self._plan_message(p)))
+            uploaders = [p.vehicle_id for p in plan.vehicles if p.role in UPLOADING_ROLES]
+
+            def done() -> bool:
+                return all(k in self.received or k in self.refused or not self._is_connected(k) for k in uploaders)
+
+            self._cond.wait_for(done, timeout=self.grace_s)
+            self.phase = "idle"
+            received = [self.received[k] for k in sorted(self.received)]
+            delivered = {c for r in received for c in r.contributors}
+            lost = sorted(p.vehicle_id for p in plan.vehicles if p.vehicle_id not in delivered)
+            return RoundOutcome(received=received, lost=lost, train_loss=dict(self.losses))
+
+    def _is_connected(self, vehicle_id: int) -> bool:
+        link = self.links.get(vehicle_id)
+        return link is not None and link.connected
+
+    def _plan_message(self, p: VehiclePlan) -> pb.Plan:
+        head = self.links.get(p.head_id)
+        return pb.Plan(
+            role=p.role, model_version=p.model_version, head_id=p.head_id,
+            head_address=head.v2v_address if head is not None else "",
+            members=[pb.MemberSlot(vehicle_id=m, arrival_s=self.plans[m].arrival_s, deadline_s=self.plans[m].deadline_s,
+                                   num_samples=self.samples.get(m, 0)) for m in p.members],
+            resource_blocks=list(p.resource_blocks), ready_s=p.ready_s, arrival_s=p.arrival_s,
+            deadline_s=p.deadline_s, collect_deadline_s=p.collect_deadline_s, member_wait_s=self.grace_s / 2,
+        )
+
+    def shutdown(self) -> None:
+        """Tell every connected vehicle to stop."""
+        with self._cond:
+            for link in self.links.values():
+                link.instructions.put(pb.Instruction(kind=pb.Instruction.SHUTDOWN, round=self.round))
+
+
+def serve(fleet: RemoteFleet, listen: str, max_message_bytes: int, extra_workers: int = 16) -> tuple[grpc.Server, int]:
+    """Start the gRPC server on ``listen`` (port 0 = any free port); return it and the bound port."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from cvfl.common.wire import channel_options
+
+    server = grpc.server(ThreadPoolExecutor(max_workers=2 * fleet.max_vehicles + extra_workers),
+                         handlers=fleet.handlers(), options=channel_options(max_message_bytes))
+    port = server.add_insecure_port(listen)
+    if port == 0:
+        raise OSError(f"cannot listen on {listen}")
+    server.start()
+    return server, port
+

@@ -1,0 +1,128 @@
+"""The ``cvfl-vehicle`` process: join the MEC, follow its instructions, train, upload.
+
+The vehicle's data never leaves it: from the run's seed it derives which shards
+of its *own copy* of the data set it holds (an emulation convenience, the same
+assignment the server and ``cvfl simulate`` derive). Only updates travel.
+"""
+
+from __future__ import annotations
+
+import logging
+from concurrent.futures import ThreadPoolExecutor
+
+import grpc
+import numpy as np
+import torch
+
+from cvfl.common.aggregation import fedavg
+from cvfl.common.config import loads_config
+from cvfl.common.population import make_population
+from cvfl.common.task import load_task
+from cvfl.common.wire import PROTOCOL_VERSION, channel_options, read_tensor, update_chunks
+from cvfl.v1 import cvfl_pb2 as pb
+from cvfl.v1 import cvfl_pb2_grpc as rpc
+from cvfl.vehicle.agent import VehicleAgent
+from cvfl.vehicle.v2v import HeadService
+
+log = logging.getLogger("cvfl.vehicle")
+
+
+class VehicleProcess:
+    """One vehicle agent connected to a MEC server."""
+
+    def __init__(self, server: str, vehicle_id: int, v2v_listen: str, v2v_advertise: str | None = None,
+                 data_dir: str | None = None, join_timeout_s: float = 300.0) -> None:
+        self.server_address = server
+        self.vehicle_id = vehicle_id
+        self.v2v_listen = v2v_listen
+        self.v2v_advertise = v2v_advertise
+        self.data_dir = data_dir
+        self.join_timeout_s = join_timeout_s
+
+    def run(self) -> None:
+        """Serve until the server says SHUTDOWN or goes away."""
+        max_bytes = 4 * 1024 * 1024
+        channel = grpc.insecure_channel(self.server_address, options=channel_options(max_bytes))
+        self.mec = rpc.MecStub(channel)
+        # The V2V service must be up before joining: its address is announced at join.
+        head = HeadService(self.vehicle_id, 0, max_bytes, plan_wait_s=10.0)
+        v2v = grpc.server(ThreadPoolExecutor(max_workers=8), handlers=head.handlers(), options=channel_options(max_bytes))
+        port = v2v.add_insecure_port(self.v2v_listen)
+        v2v.start()
+        host = self.v2v_listen.rsplit(":", 1)[0]
+        address = self.v2v_advertise or f"{host}:{port}"
+        reply = self.mec.Join(pb.JoinRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id,
+                                             v2v_address=address), wait_for_ready=True, timeout=self.join_timeout_s)
+        config = loads_config(reply.config_toml)
+        if self.data_dir:
+            config.run.data_dir = self.data_dir
+        torch.set_num_threads(config.training.threads)
+        task = load_task(config)
+        data = make_population(config, task).vehicles[self.vehicle_id]
+        self.agent = VehicleAgent(data, task, config.training, config.run.seed)
+        self.model = task.build_model()
+        self.num_parameters = int(reply.num_parameters)
+        head.num_parameters = self.num_parameters
+        head.plan_wait_s = config.network.grace_s / 2
+        self.head = head
+        self.grace_s = config.network.grace_s
+        log.info("vehicle %d joined, V2V at %s, %d samples", self.vehicle_id, address, data.num_samples)
+        try:
+            stream = self.mec.Subscribe(pb.SubscribeRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id))
+            for instruction in stream:
+                if instruction.kind == pb.Instruction.EVALUATE:
+                    self._evaluate(instruction)
+                elif instruction.kind == pb.Instruction.TRAIN:
+                    self._train(instruction)
+                elif instruction.kind == pb.Instruction.SHUTDOWN:
+                    log.info("vehicle %d: shutdown", self.vehicle_id)
+                    break
+        finally:
+            v2v.stop(grace=1.0)
+            channel.close()
+
+    def _fetch(self, round_index: int, version: int) -> np.ndarray:
+        chunks = self.mec.FetchModel(pb.FetchModelRequest(protocol_version=PROTOCOL_VERSION, round=round_index,
+                                                          model_version=version), timeout=self.grace_s)
+        return read_tensor(chunks, self.num_parameters)
+
+    def _evaluate(self, instruction: pb.Instruction) -> None:
+        versions = [self._fetch(instruction.round, v) for v in range(instruction.num_versions)]
+        self.head.begin(instruction.round, None)
+        preferences = self.agent.evaluate(self.model, versions)
+        self._call(self.mec.ReportFeedback, pb.Feedback(
+            protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id, round=instruction.round,
+            num_samples=self.agent.num_samples, label_histogram=[int(c) for c in self.agent.label_histogram],
+            batch_seconds=self.agent.data.batch_seconds, preferences=[float(p) for p in preferences],
+        ))
+
+    def _train(self, instruction: pb.Instruction) -> None:
+        plan, round_index = instruction.plan, instruction.round
+        self.head.begin(round_index, plan)  # before training: members may be quicker than us
+        params = self._fetch(round_index, plan.model_version)
+        update, loss = self.agent.train(self.model, params, plan.model_version, round_index)
+        header = pb.UpdateHeader(protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id, round=round_index,
+                                 model_version=plan.model_version, num_samples=update.num_samples, train_loss=loss)
+        if plan.role == "member":
+            with grpc.insecure_channel(plan.head_address, options=channel_options(4 * 1024 * 1024)) as channel:
+                self._call(rpc.V2VStub(channel).Submit, update_chunks(header, update.delta))
+            return
+        if plan.role == "head":
+            accepted = self.head.collect(plan.member_wait_s)
+            members = sorted(accepted)
+            update = fedavg([update] + [accepted[m][0] for m in members])
+            header.num_samples = update.num_samples
+            header.member_losses_ids.extend(members)
+            header.member_losses.extend(accepted[m][1] for m in members)
+            header.contributors.extend([self.vehicle_id, *members])
+        else:
+            header.contributors.append(self.vehicle_id)
+        self._call(self.mec.Upload, update_chunks(header, update.delta))
+
+    def _call(self, method, request) -> None:
+        """Send, and log (not raise) a refusal: a late update is the channel's verdict, not a crash."""
+        try:
+            method(request, timeout=self.grace_s)
+        except grpc.RpcError as exc:
+            log.warning("vehicle %d: %s refused: %s %s", self.vehicle_id, getattr(method, "_method", "call"),
+                        exc.code().name, exc.details())

@@ -1,0 +1,101 @@
+"""The V2V service a cluster-head runs for its members (Step 4, first tier).
+
+Every vehicle serves it; it accepts updates only in rounds where the vehicle is a
+cluster-head, only from the members the MEC matched to it, and only if the
+member's emulated arrival (from the head's plan, computed by the server) meets
+the member's deadline: the receiver decides, not the sender.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+import grpc
+
+from cvfl.common.aggregation import Update
+from cvfl.common.wire import Rejected, check_protocol, client_stream, read_update
+from cvfl.server.timeline import on_time
+from cvfl.v1 import cvfl_pb2 as pb
+
+log = logging.getLogger("cvfl.v2v")
+
+
+class HeadService:
+    """Collects the members' updates of the current round for this vehicle's cluster."""
+
+    def __init__(self, vehicle_id: int, num_parameters: int, max_message_bytes: int, plan_wait_s: float) -> None:
+        self.vehicle_id = vehicle_id
+        self.num_parameters = num_parameters
+        self.max_bytes = max_message_bytes
+        self.plan_wait_s = plan_wait_s
+        self._cond = threading.Condition()
+        self.round = 0
+        self.model_version = -1
+        self.slots: dict[int, pb.MemberSlot] = {}
+        self.accepted: dict[int, tuple[Update, float]] = {}
+        self.resolved: set[int] = set()
+        self.open = False
+
+    def handlers(self) -> list[grpc.GenericRpcHandler]:
+        return [grpc.method_handlers_generic_handler("cvfl.v1.V2V", {"Submit": client_stream(self._submit, pb.Ack)})]
+
+    def begin(self, round_index: int, plan: pb.Plan | None) -> None:
+        """Start a round: as a head with ``plan``'s members, or (None) as no head."""
+        with self._cond:
+            self.round = round_index
+            is_head = plan is not None and plan.role == "head"
+            self.model_version = plan.model_version if is_head else -1
+            self.slots = {m.vehicle_id: m for m in plan.members} if is_head else {}
+            self.accepted, self.resolved = {}, set()
+            self.open = is_head
+            self._cond.notify_all()
+
+    def collect(self, timeout_s: float) -> dict[int, tuple[Update, float]]:
+        """Return the accepted members' (update, loss) once all are resolved or the wait ends."""
+        with self._cond:
+            self._cond.wait_for(lambda: self.resolved >= set(self.slots), timeout=timeout_s)
+            self.open = False  # later submissions are refused: the aggregate is being made
+            return dict(self.accepted)
+
+    def _submit(self, raw_iterator, context) -> pb.Ack:
+        header, read_tensor = read_update(raw_iterator, self.num_parameters, self.max_bytes)
+        sender = header.vehicle_id
+        check_protocol(header.protocol_version, f"vehicle {sender}")
+        with self._cond:
+            # The member may be faster than this head's instruction stream: wait briefly for the plan.
+            self._cond.wait_for(lambda: self.round >= header.round, timeout=self.plan_wait_s)
+            slot = self._check(header)
+        delta = read_tensor()
+        with self._cond:
+            self._check(header)
+            self.resolved.add(sender)
+            self._cond.notify_all()
+            if not on_time(slot.arrival_s, slot.deadline_s):
+                raise Rejected(grpc.StatusCode.DEADLINE_EXCEEDED,
+                               f"deadline missed: vehicle {sender}'s update reaches head {self.vehicle_id} at emulated "
+                               f"{slot.arrival_s:.3f} s, after its deadline {slot.deadline_s:.3f} s (link lifetime / δ)")
+            self.accepted[sender] = (Update(delta, int(header.num_samples), self.model_version), float(header.train_loss))
+        return pb.Ack(detail=f"accepted by head {self.vehicle_id}")
+
+    def _check(self, header: pb.UpdateHeader) -> pb.MemberSlot:
+        sender = header.vehicle_id
+        if header.round < self.round:
+            raise Rejected(grpc.StatusCode.FAILED_PRECONDITION, f"stale round {header.round}: head {self.vehicle_id} is in round {self.round}")
+        if header.round > self.round or not (self.open or sender in self.resolved):
+            state = "is not a cluster-head" if not self.slots else "has closed its cluster"
+            raise Rejected(grpc.StatusCode.FAILED_PRECONDITION, f"vehicle {self.vehicle_id} {state} in round {header.round}")
+        slot = self.slots.get(sender)
+        if slot is None:
+            raise Rejected(grpc.StatusCode.PERMISSION_DENIED,
+                           f"vehicle {sender} is not in the cluster of head {self.vehicle_id} in round {header.round}; "
+                           f"its members are {sorted(self.slots)}")
+        if sender in self.resolved:
+            raise Rejected(grpc.StatusCode.ALREADY_EXISTS, f"vehicle {sender} already submitted in round {header.round}")
+        if header.model_version != self.model_version:
+            raise Rejected(grpc.StatusCode.INVALID_ARGUMENT,
+                           f"head {self.vehicle_id} trains model version {self.model_version}, vehicle {sender} sent {header.model_version}")
+        if header.num_samples != slot.num_samples:
+            raise Rejected(grpc.StatusCode.INVALID_ARGUMENT,
+                           f"vehicle {sender} reported {slot.num_samples} samples in Step 1, its update claims {header.num_samples}")
+        return slot
