@@ -60,15 +60,7 @@ def simulate(
     if not cfg.run.task:
         locate_dataset(cfg.run.dataset, cfg.run.data_dir or None)  # fail before the progress bar starts
     label = f"{cfg.run.algorithm} · {cfg.run.scenario} · {cfg.run.dataset}-{cfg.run.model}" + (" · shift" if cfg.run.shift else "")
-    with Progress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("acc {task.fields[acc]}  heads {task.fields[heads]}  part. {task.fields[part]}"),
-        TimeElapsedColumn(),
-        console=console,
-        disable=quiet,
-    ) as progress:
+    with _progress(quiet) as progress:
         bar = progress.add_task(label, total=cfg.run.rounds, acc="-", heads="-", part="-")
 
         def on_round(m: dict) -> None:
@@ -80,8 +72,58 @@ def simulate(
     print_summary(summary, out)
 
 
-def print_summary(summary: dict, out: Path) -> None:
-    table = Table(title="cvfl simulate — summary", show_header=True)
+@app.command()
+def launch(
+    scenario: opt.Scenario = None,
+    dataset: opt.Dataset = None,
+    model: opt.Model = None,
+    algorithm: opt.Algorithm = None,
+    shift: opt.Shift = None,
+    rounds: opt.Rounds = None,
+    vehicles: opt.Vehicles = None,
+    seed: opt.Seed = None,
+    data_dir: opt.DataDir = None,
+    config: opt.ConfigFile = None,
+    set_: opt.Set = None,
+    out: opt.Out = Path("runs/launch"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Run the same process as `cvfl simulate` as real processes: one cvfl-server and N cvfl-vehicle on loopback."""
+    cfg = opt.resolve(config, set_, data_dir, scenario=scenario, dataset=dataset, model=model, algorithm=algorithm,
+                      shift=shift, rounds=rounds, vehicles=vehicles, seed=seed)
+    from cvfl.common.datasets import locate_dataset
+    from cvfl.launch import launch as run_launch
+
+    if not cfg.run.task:
+        locate_dataset(cfg.run.dataset, cfg.run.data_dir or None)
+    label = f"launch · {cfg.run.vehicles} vehicles · {cfg.run.algorithm} · {cfg.run.scenario}"
+    with _progress(quiet) as progress:
+        bar = progress.add_task(label, total=cfg.run.rounds, acc="-", heads="-", part="-")
+
+        def on_event(event: dict) -> None:
+            if event["event"] == "round":
+                m = event["metrics"]
+                progress.update(bar, advance=1, acc=f"{m['test_accuracy']:.3f}", heads=m["n_cluster_heads"],
+                                part=m["n_participants"])
+
+        summary = run_launch(cfg, out, on_event)
+    print_summary(summary, out, "cvfl launch")
+
+
+def _progress(quiet: bool) -> Progress:
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("acc {task.fields[acc]}  heads {task.fields[heads]}  part. {task.fields[part]}"),
+        TimeElapsedColumn(),
+        console=console,
+        disable=quiet,
+    )
+
+
+def print_summary(summary: dict, out: Path, title: str = "cvfl simulate") -> None:
+    table = Table(title=f"{title} — summary", show_header=True)
     table.add_column("metric")
     table.add_column("value", justify="right")
     for key, value in summary.items():

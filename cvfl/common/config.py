@@ -57,6 +57,9 @@ class WorldConfig:
     mobility: str = "resample"  # paper: positions redrawn every round
     road_length_m: float = 2000.0  # coverage diameter D (authors' code)
     v2v_range_m: float = 300.0  # TR (authors' code)
+    # The link lifetime the road really offers, relative to the eq. 8 prediction the
+    # matching uses (constant speeds). 1 = the prediction holds; < 1 = links break early.
+    link_lifetime_factor: float = 1.0
 
 
 @dataclass
@@ -184,6 +187,7 @@ _MINIMUM = {
     ("run", "seed"): (0, True),
     ("world", "road_length_m"): (0, False),
     ("world", "v2v_range_m"): (0, False),
+    ("world", "link_lifetime_factor"): (0, True),
     ("radio", "resource_blocks"): (1, True),
     ("radio", "model_size_bits"): (0, True),
     ("radio", "rb_bandwidth_hz"): (0, False),

@@ -58,6 +58,10 @@ def serve(
         if not joined:
             raise CvflError(f"no vehicle joined within network.join_timeout_s = {cfg.network.join_timeout_s} s")
         emit({"event": "started", "vehicles": len(joined)}, f"{len(joined)} vehicles connected; starting")
+        fleet.on_plan = lambda plan: emit(
+            {"event": "plan", "round": plan.round_index,
+             "vehicles": [[p.vehicle_id, p.role, p.head_id] for p in plan.vehicles]},
+            None)
         engine = build_engine(cfg, setup, fleet)
         history, summary = run_engine(engine, cfg, out, lambda m: emit(
             {"event": "round", "metrics": m},
@@ -70,8 +74,9 @@ def serve(
 
 
 def _emitter(events: bool):
-    def emit(event: dict, text: str) -> None:
-        print(json.dumps(event) if events else text, flush=True)
+    def emit(event: dict, text: str | None) -> None:
+        if events or text is not None:
+            print(json.dumps(event) if events else text, flush=True)
 
     return emit
 

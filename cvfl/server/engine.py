@@ -280,7 +280,7 @@ class RoundEngine:
                         ready_s=float(actual_s[v]),
                         arrival_s=float(actual_s[v] + transfer_s(self.model_bits, v2v_rate_bps[v, h])),
                         # eq. 8 / problem 13: the link must outlast the upload, and the head stops collecting
-                        deadline_s=float(min(link_lifetime_s[v, h], collect_s)),
+                        deadline_s=float(min(link_lifetime_s[v, h] * cfg.world.link_lifetime_factor, collect_s)),
                     )
                 )
         info = {

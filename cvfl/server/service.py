@@ -71,6 +71,7 @@ class RemoteFleet:
         self.received: dict[int, Received] = {}
         self.refused: set[int] = set()
         self.losses: dict[int, float] = {}
+        self.on_plan = None  # optional callback(RoundPlan) before a round's instructions go out
 
     # -- gRPC -----------------------------------------------------------------
 
@@ -249,12 +250,19 @@ class RemoteFleet:
             self.phase = "idle"
             return [self.feedbacks[k] for k in sorted(self.feedbacks)]
 
-    def execute(self, plan: RoundPlan, versions: Sequence[np.ndarray]) -> RoundOutcome:
+    def open_round(self, plan: RoundPlan, versions: Sequence[np.ndarray]) -> None:
+        """Start collecting the uploads of ``plan`` (Steps 4–5)."""
         with self._cond:
             self.round, self.phase = plan.round_index, "train"
             self.versions = [np.asarray(v, dtype=np.float32) for v in versions]
             self.plans = {p.vehicle_id: p for p in plan.vehicles}
             self.received, self.refused, self.losses = {}, set(), {}
+
+    def execute(self, plan: RoundPlan, versions: Sequence[np.ndarray]) -> RoundOutcome:
+        if self.on_plan is not None:
+            self.on_plan(plan)
+        self.open_round(plan, versions)
+        with self._cond:
             for p in plan.vehicles:
                 link = self.links.get(p.vehicle_id)
                 if link is not None and link.connected:

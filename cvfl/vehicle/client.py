@@ -8,6 +8,7 @@ assignment the server and ``cvfl simulate`` derive). Only updates travel.
 from __future__ import annotations
 
 import logging
+import resource
 from concurrent.futures import ThreadPoolExecutor
 
 import grpc
@@ -61,6 +62,8 @@ class VehicleProcess:
         data = make_population(config, task).vehicles[self.vehicle_id]
         self.agent = VehicleAgent(data, task, config.training, config.run.seed)
         self.model = task.build_model()
+        # torch loads its compiler stack when the first optimizer is built (~1 s): do it now, not in round 1
+        torch.optim.SGD(self.model.parameters(), lr=0.1)
         self.num_parameters = int(reply.num_parameters)
         head.num_parameters = self.num_parameters
         head.plan_wait_s = config.network.grace_s / 2
@@ -80,6 +83,8 @@ class VehicleProcess:
         finally:
             v2v.stop(grace=1.0)
             channel.close()
+            peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+            log.warning("vehicle %d: peak RSS %.1f MiB", self.vehicle_id, peak_mib)
 
     def _fetch(self, round_index: int, version: int) -> np.ndarray:
         chunks = self.mec.FetchModel(pb.FetchModelRequest(protocol_version=PROTOCOL_VERSION, round=round_index,

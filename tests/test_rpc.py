@@ -1,0 +1,185 @@
+"""Bad input to the MEC service and to a cluster-head's V2V service, over real gRPC on loopback.
+
+Each bad message gets a status a person can act on; the service keeps serving;
+what it aggregates is exactly what it would be without the bad message.
+"""
+
+from concurrent.futures import ThreadPoolExecutor
+
+import grpc
+import numpy as np
+import pytest
+
+from cvfl.common.aggregation import Update, apply_updates, fedavg
+from cvfl.common.wire import PROTOCOL_VERSION, channel_options, update_chunks
+from cvfl.server.engine import RoundPlan, VehiclePlan
+from cvfl.server.service import RemoteFleet, serve
+from cvfl.v1 import cvfl_pb2 as pb
+from cvfl.v1 import cvfl_pb2_grpc as rpc
+from cvfl.vehicle.v2v import HeadService
+
+P = 64  # parameters of the toy model
+LIMIT = 16 * 1024
+SAMPLES = {0: 100, 1: 200, 2: 300, 3: 400, 4: 500}
+
+
+def _delta(seed, size=P):
+    return np.random.default_rng(seed).normal(size=size).astype(np.float32)
+
+
+def _header(vehicle, round_index=3, version=0, num_samples=None, contributors=None, protocol=PROTOCOL_VERSION):
+    return pb.UpdateHeader(protocol_version=protocol, vehicle_id=vehicle, round=round_index, model_version=version,
+                           num_samples=SAMPLES.get(vehicle, 1) if num_samples is None else num_samples,
+                           contributors=[vehicle] if contributors is None else contributors)
+
+
+def _expect(call, code, text):
+    with pytest.raises(grpc.RpcError) as info:
+        call()
+    assert info.value.code() == code, info.value.details()
+    assert text in info.value.details()
+    return info.value.details()
+
+
+@pytest.fixture
+def mec():
+    fleet = RemoteFleet("", P, 10, vehicles=5, grace_s=2.0, max_message_bytes=LIMIT)
+    server, port = serve(fleet, "127.0.0.1:0", LIMIT)
+    channel = grpc.insecure_channel(f"127.0.0.1:{port}", options=channel_options(10 * LIMIT))
+    stub = rpc.MecStub(channel)
+    for k in SAMPLES:
+        stub.Join(pb.JoinRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=k, v2v_address=f"127.0.0.1:{9000 + k}"))
+    fleet.samples = dict(SAMPLES)
+    plan = RoundPlan(3, (
+        VehiclePlan(0, "head", 0, members=(1, 2), arrival_s=1.0, deadline_s=5.0),
+        VehiclePlan(1, "member", 0, head_id=0, arrival_s=0.5, deadline_s=2.0),
+        VehiclePlan(2, "member", 0, head_id=0, arrival_s=0.5, deadline_s=2.0),
+        VehiclePlan(3, "direct", 0, arrival_s=9.0, deadline_s=5.0),  # planned to arrive late
+        VehiclePlan(4, "direct", 0, arrival_s=1.0, deadline_s=5.0),
+    ))
+    base = [np.zeros(P, dtype=np.float32)]
+    fleet.open_round(plan, base)
+    yield fleet, stub, channel, base
+    channel.close()
+    server.stop(None)
+
+
+def _upload(stub, header, delta):
+    return stub.Upload(update_chunks(header, delta), timeout=5)
+
+
+def test_each_bad_upload_is_refused_and_the_aggregate_is_unchanged(mec):
+    fleet, stub, channel, base = mec
+    bad = grpc.StatusCode
+    raw_upload = channel.stream_unary("/cvfl.v1.Mec/Upload")
+    _expect(lambda: raw_upload(iter([b"\xff\xff\xff"]), timeout=5), bad.INVALID_ARGUMENT, "not a valid cvfl.v1.UpdateChunk")
+    _expect(lambda: _upload(stub, _header(4), _delta(1, P + 1)), bad.INVALID_ARGUMENT, "does not match the model's (64,)")
+    _expect(lambda: _upload(stub, _header(4), _delta(1).astype(np.float64)), bad.INVALID_ARGUMENT, "dtype 'float64'")
+    nan = _delta(1)
+    nan[5] = np.nan
+    _expect(lambda: _upload(stub, _header(4), nan), bad.INVALID_ARGUMENT, "NaN or Inf")
+    huge = pb.UpdateChunk(header=_header(4), data=b"\0" * (2 * LIMIT))
+    _expect(lambda: channel.stream_unary("/cvfl.v1.Mec/Upload")(iter([huge.SerializeToString()]), timeout=5),
+            bad.RESOURCE_EXHAUSTED, "larger than max")
+    _expect(lambda: _upload(stub, _header(9), _delta(1)), bad.NOT_FOUND, "unknown vehicle id 9")
+    _expect(lambda: _upload(stub, _header(4, round_index=2), _delta(1)), bad.FAILED_PRECONDITION, "stale round 2")
+    _expect(lambda: _upload(stub, _header(4, round_index=4), _delta(1)), bad.FAILED_PRECONDITION, "future round 4")
+    _expect(lambda: _upload(stub, _header(4, protocol=2), _delta(1)), bad.FAILED_PRECONDITION, "speaks cvfl protocol v2")
+    _expect(lambda: _upload(stub, _header(1), _delta(1)), bad.FAILED_PRECONDITION,
+            "members send their update to their cluster-head")
+    _expect(lambda: _upload(stub, _header(4, version=1), _delta(1)), bad.INVALID_ARGUMENT, "model version 0")
+    _expect(lambda: _upload(stub, _header(0, num_samples=999, contributors=[0, 1]), _delta(2)), bad.INVALID_ARGUMENT,
+            "not the contributors' total 300")
+    _expect(lambda: _upload(stub, _header(0, num_samples=500, contributors=[0, 3]), _delta(2)), bad.INVALID_ARGUMENT,
+            "name only its planned members [1, 2]")
+    _expect(lambda: _upload(stub, _header(3), _delta(3)), bad.DEADLINE_EXCEEDED, "deadline missed")
+    # the service still serves: the good uploads go through, once
+    _upload(stub, _header(0, num_samples=600, contributors=[0, 1, 2]), _delta(2))
+    _upload(stub, _header(4), _delta(4))
+    _expect(lambda: _upload(stub, _header(4), _delta(4)), bad.ALREADY_EXISTS, "already uploaded")
+    _expect(lambda: _upload(stub, _header(3), _delta(3)), bad.ALREADY_EXISTS, "already uploaded")
+
+    assert sorted(fleet.received) == [0, 4] and fleet.refused == {3}
+    received = [fleet.received[k].update for k in sorted(fleet.received)]
+    expected = [Update(_delta(2), 600), Update(_delta(4), 500)]
+    np.testing.assert_array_equal(apply_updates({0: base[0]}, received)[0], apply_updates({0: base[0]}, expected)[0])
+
+
+def test_bad_join_and_feedback(mec):
+    fleet, stub, channel, _ = mec
+    bad = grpc.StatusCode
+    _expect(lambda: channel.unary_unary("/cvfl.v1.Mec/Join")(b"\xff\xff", timeout=5), bad.INVALID_ARGUMENT,
+            "not a valid cvfl.v1.JoinRequest")
+    _expect(lambda: stub.Join(pb.JoinRequest(protocol_version=2, vehicle_id=0, v2v_address="x:1")),
+            bad.FAILED_PRECONDITION, "speaks cvfl protocol v2, this process speaks v1")
+    _expect(lambda: stub.Join(pb.JoinRequest(protocol_version=1, vehicle_id=50, v2v_address="x:1")),
+            bad.INVALID_ARGUMENT, "out of range")
+    feedback = pb.Feedback(protocol_version=1, vehicle_id=4, round=3, num_samples=500,
+                           label_histogram=[50] * 10, batch_seconds=0.005, preferences=[0.5])
+    _expect(lambda: stub.ReportFeedback(feedback), bad.FAILED_PRECONDITION, "not collecting feedback")
+    fleet.phase = "feedback"
+    wrong = pb.Feedback(); wrong.CopyFrom(feedback); wrong.preferences[:] = [1.5]
+    _expect(lambda: stub.ReportFeedback(wrong), bad.INVALID_ARGUMENT, "one accuracy in [0, 1] per model version")
+    wrong.CopyFrom(feedback); wrong.label_histogram[:] = [1] * 10
+    _expect(lambda: stub.ReportFeedback(wrong), bad.INVALID_ARGUMENT, "summing to num_samples")
+    stub.ReportFeedback(feedback)
+    _expect(lambda: stub.ReportFeedback(feedback), bad.ALREADY_EXISTS, "already reported")
+    assert list(fleet.feedbacks) == [4]
+
+
+@pytest.fixture
+def head():
+    service = HeadService(vehicle_id=0, num_parameters=P, max_message_bytes=LIMIT, plan_wait_s=0.2)
+    server = grpc.server(ThreadPoolExecutor(4), handlers=service.handlers(), options=channel_options(LIMIT))
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    channel = grpc.insecure_channel(f"127.0.0.1:{port}", options=channel_options(10 * LIMIT))
+    yield service, rpc.V2VStub(channel), channel
+    channel.close()
+    server.stop(None)
+
+
+def test_head_accepts_only_its_members_on_time(head):
+    service, stub, channel = head
+    bad = grpc.StatusCode
+    plan = pb.Plan(role="head", model_version=0, members=[
+        pb.MemberSlot(vehicle_id=1, arrival_s=1.0, deadline_s=2.0, num_samples=200),
+        pb.MemberSlot(vehicle_id=2, arrival_s=3.0, deadline_s=2.0, num_samples=300),  # its link breaks first
+    ])
+
+    def submit(header, delta):
+        return stub.Submit(update_chunks(header, delta), timeout=5)
+
+    service.begin(5, None)
+    _expect(lambda: submit(_header(1, round_index=5), _delta(1)), bad.FAILED_PRECONDITION, "is not a cluster-head in round 5")
+    service.begin(5, plan)
+    _expect(lambda: channel.stream_unary("/cvfl.v1.V2V/Submit")(iter([b"\xff"]), timeout=5), bad.INVALID_ARGUMENT,
+            "not a valid cvfl.v1.UpdateChunk")
+    _expect(lambda: submit(_header(7, round_index=5), _delta(1)), bad.PERMISSION_DENIED, "not in the cluster of head 0")
+    _expect(lambda: submit(_header(1, round_index=4), _delta(1)), bad.FAILED_PRECONDITION, "stale round 4")
+    _expect(lambda: submit(_header(1, round_index=5, num_samples=5), _delta(1)), bad.INVALID_ARGUMENT, "reported 200 samples")
+    _expect(lambda: submit(_header(1, round_index=5, protocol=3), _delta(1)), bad.FAILED_PRECONDITION, "protocol v3")
+    _expect(lambda: submit(_header(1, round_index=5), _delta(1, P - 1)), bad.INVALID_ARGUMENT, "does not match")
+    submit(_header(1, round_index=5), _delta(1))
+    _expect(lambda: submit(_header(1, round_index=5), _delta(1)), bad.ALREADY_EXISTS, "already submitted")
+    _expect(lambda: submit(_header(2, round_index=5), _delta(2)), bad.DEADLINE_EXCEEDED, "deadline missed")
+    accepted = service.collect(timeout_s=1.0)  # both resolved: returns at once
+    assert sorted(accepted) == [1]
+    np.testing.assert_array_equal(accepted[1][0].delta, _delta(1))
+    _expect(lambda: submit(_header(1, round_index=5), _delta(1)), bad.ALREADY_EXISTS, "already submitted")
+
+
+def test_head_waits_for_a_member_that_is_still_coming(head):
+    service, stub, _ = head
+    import threading
+
+    plan = pb.Plan(role="head", model_version=0, members=[pb.MemberSlot(vehicle_id=1, arrival_s=1, deadline_s=2, num_samples=200)])
+    # the member's update arrives before the head's own instruction: the service waits for the plan
+    service.plan_wait_s = 5.0
+    sender = threading.Thread(target=lambda: stub.Submit(update_chunks(_header(1, round_index=6), _delta(1)), timeout=5))
+    sender.start()
+    service.begin(6, plan)
+    accepted = service.collect(timeout_s=5.0)
+    sender.join()
+    assert list(accepted) == [1]
+    assert fedavg([accepted[1][0]]).num_samples == 200
