@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import sys
+import threading
 from pathlib import Path
 
 import typer
@@ -51,6 +52,7 @@ def serve(
         raise CvflError(f"cannot listen on {listen}: {exc}") from None
     host = listen.rsplit(":", 1)[0]
     emit = _emitter(events)
+    fleet.on_join = lambda vehicle_id: emit({"event": "joined", "vehicle": vehicle_id}, None)
     emit({"event": "listening", "address": f"{host}:{port}"}, f"cvfl-server listening on {host}:{port}; "
          f"waiting for {cfg.run.vehicles} vehicles")
     try:
@@ -74,9 +76,12 @@ def serve(
 
 
 def _emitter(events: bool):
+    lock = threading.Lock()  # gRPC threads emit too: one whole line at a time
+
     def emit(event: dict, text: str | None) -> None:
         if events or text is not None:
-            print(json.dumps(event) if events else text, flush=True)
+            with lock:
+                print(json.dumps(event) if events else text, flush=True)
 
     return emit
 

@@ -72,6 +72,7 @@ class RemoteFleet:
         self.refused: set[int] = set()
         self.losses: dict[int, float] = {}
         self.on_plan = None  # optional callback(RoundPlan) before a round's instructions go out
+        self.on_join = None  # optional callback(vehicle_id) once a (re)joined vehicle subscribes
 
     # -- gRPC -----------------------------------------------------------------
 
@@ -115,6 +116,8 @@ class RemoteFleet:
             link = self._known(request.vehicle_id)
             link.connected = True
             self._cond.notify_all()
+        if self.on_join is not None:
+            self.on_join(request.vehicle_id)
         # When the stream ends (vehicle gone), wake the queue so this thread returns.
         context.add_callback(lambda: link.instructions.put(None))
         try:

@@ -1,0 +1,352 @@
+"""``cvfl experiment``: every experiment file runs; expansion, resumability, failures, listing, bad input."""
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from cvfl.common.datasets import DEBIAN_FASHION_MNIST_DIR
+from cvfl.common.errors import ConfigError
+from cvfl.common.task import accuracy, sgd_train
+from cvfl.experiments import (
+    default_experiments_dir,
+    expand,
+    find_experiments,
+    load_experiment,
+    resolve_experiments,
+    run_experiments,
+    run_status,
+    write_manifests,
+)
+from cvfl.report import build_report
+
+EXPERIMENT_FILES = sorted(default_experiments_dir().glob("*.toml"))
+
+needs_fmnist = pytest.mark.skipif(
+    not DEBIAN_FASHION_MNIST_DIR.is_dir(), reason="needs Debian's dataset-fashion-mnist (apt-get install dataset-fashion-mnist)"
+)
+
+
+# --------------------------------------------------------------------------- #
+# A tiny task so that the runner's tests need no data set and take a second
+# --------------------------------------------------------------------------- #
+
+
+class Blobs:
+    """Ten Gaussian blobs in 8 dimensions: a model learns them in a round or two."""
+
+    name = "blobs"
+    num_classes = 10
+
+    def __init__(self):
+        rng = np.random.default_rng(0)
+        centres = rng.normal(scale=3.0, size=(10, 8))
+        self.train_labels = np.repeat(np.arange(10), 300)
+        self.test_labels = np.repeat(np.arange(10), 100)
+        self._x = {
+            "train": torch.tensor(centres[self.train_labels] + rng.normal(size=(3000, 8)), dtype=torch.float32),
+            "test": torch.tensor(centres[self.test_labels] + rng.normal(size=(1000, 8)), dtype=torch.float32),
+        }
+
+    def build_model(self):
+        return nn.Sequential(nn.Linear(8, 16), nn.ReLU(), nn.Linear(16, 10))
+
+    def features(self, split, indices):
+        return self._x[split][torch.as_tensor(np.asarray(indices, dtype=np.int64))]
+
+    train = staticmethod(sgd_train)
+    evaluate = staticmethod(accuracy)
+
+
+class BrokenBlobs(Blobs):
+    def train(self, *args, **kwargs):
+        raise RuntimeError("the vehicle's CPU caught fire")
+
+
+def make_blobs(config):
+    return Blobs()
+
+
+def make_broken_blobs(config):
+    return BrokenBlobs()
+
+
+BLOBS_CONFIG = """
+[config]
+run.task = "tests.test_experiments:make_blobs"
+run.vehicles = 6
+run.rounds = 2
+data = { num_shards = 60, max_shards = 5 }
+"""
+
+
+def write_experiment(directory: Path, name: str, body: str) -> Path:
+    path = directory / f"{name}.toml"
+    path.write_text(textwrap.dedent(body))
+    return path
+
+
+def blobs_experiment(directory: Path, extra: str = "", name: str = "blobs") -> Path:
+    return write_experiment(directory, name, f"""
+        [experiment]
+        reproduces = "nothing (a test)"
+        title = "blobs"
+        {BLOBS_CONFIG}
+        [[variant]]
+        name = "four-rbs"
+        [[variant]]
+        name = "two-rbs"
+        config.radio.resource_blocks = 2
+        {extra}
+    """)
+
+
+# --------------------------------------------------------------------------- #
+# Every experiment file of the repository parses and runs (2 rounds, 1 seed)
+# --------------------------------------------------------------------------- #
+
+
+def test_the_repository_has_one_file_per_result_of_section_v():
+    reproduced = {e.reproduces for e in find_experiments()}
+    assert reproduced == {"Fig. 3", "Fig. 4", "Fig. 5", "Fig. 6", "Tables II and III", "Table IV"}
+
+
+@needs_fmnist
+@pytest.mark.parametrize("path", EXPERIMENT_FILES, ids=[p.stem for p in EXPERIMENT_FILES])
+def test_every_experiment_file_parses_and_runs(path, tmp_path):
+    experiment = load_experiment(path)
+    expansion = expand([experiment], seeds=[1], out=tmp_path, rounds=2, max_vehicles=50)
+    write_manifests([experiment], expansion, tmp_path)
+    report = run_experiments(expansion.runs)
+    assert not report.failed, [(o.run.label, o.error) for o in report.failed]
+    assert len(report.ran) == len(expansion.runs) > 0
+    for run in expansion.runs:
+        assert run_status(run) == "done"
+        outputs = {"summary.json", "rows.json"} if run.kind == "matching-bench" else {"summary.json", "metrics.jsonl", "config.toml"}
+        assert outputs <= {p.name for p in run.out_dir.iterdir()}
+    # MNIST is either found or its configurations are skipped with the reason, never half-run
+    ran_variants = {r.variant for r in expansion.runs}
+    assert all(s.variant not in ran_variants and "MNIST" in s.reason for s in expansion.skipped)
+    result = build_report([tmp_path], tmp_path / "docs")
+    assert (tmp_path / "docs" / "figures" / f"{experiment.name}.png").is_file() and result.page.is_file()
+
+
+# --------------------------------------------------------------------------- #
+# Expansion
+# --------------------------------------------------------------------------- #
+
+
+def test_expansion_crosses_variants_matrix_algorithms_and_seeds_with_overrides_in_order(tmp_path):
+    path = write_experiment(tmp_path, "grid", f"""
+        [experiment]
+        reproduces = "Table X"
+        title = "grid"
+        algorithms = ["cvfl", "vanilla"]
+        {BLOBS_CONFIG}
+        radio.model_size_bits = 160000
+
+        [config_by_algorithm.vanilla]
+        radio.resource_blocks = 6
+
+        [[matrix]]
+        key = "cluster.max_members"
+        values = [1, 2]
+        tag = "n"
+
+        [[variant]]
+        name = "a"
+        config.radio.model_size_bits = 320000
+
+        [[variant]]
+        name = "b"
+        algorithms = ["cvfl"]
+        matrix = false
+        config_by_algorithm.cvfl.radio.resource_blocks = 3
+    """)
+    experiment = load_experiment(path)
+    assert [v.name for v in experiment.variants] == ["a-n1", "a-n2", "b"]
+    assert experiment.n_configurations == 2 * 2 + 1
+    runs = expand([experiment], seeds=[1, 2], out=tmp_path / "out", rounds=7).runs
+    assert len(runs) == 5 * 2
+    by_label = {r.label: r for r in runs}
+    vanilla = by_label["grid/a-n2/vanilla/seed2"]
+    assert vanilla.out_dir == tmp_path / "out" / "grid" / "a-n2" / "vanilla" / "seed2"
+    config = vanilla.config()
+    assert (config.run.algorithm, config.run.seed, config.run.rounds) == ("vanilla", 2, 7)
+    assert config.radio.model_size_bits == 320000  # the variant's key beats the experiment's
+    assert config.radio.resource_blocks == 6 and config.cluster.max_members == 2
+    cvfl_b = by_label["grid/b/cvfl/seed1"].config()
+    assert cvfl_b.radio.resource_blocks == 3 and cvfl_b.radio.model_size_bits == 160000
+    assert cvfl_b.cluster.max_members == 2  # not in the matrix: the default
+    assert by_label["grid/a-n1/cvfl/seed1"].config().radio.resource_blocks == 4
+
+
+def test_configurations_whose_data_set_is_missing_are_skipped_with_the_reason(tmp_path):
+    (tmp_path / "empty").mkdir()
+    path = write_experiment(tmp_path, "data", f"""
+        [experiment]
+        reproduces = "Fig. X"
+        title = "data"
+        {BLOBS_CONFIG}
+        [[variant]]
+        name = "blobs"
+        [[variant]]
+        name = "mnist-here"
+        config.run = {{ task = "", dataset = "mnist", data_dir = "{tmp_path / 'empty'}" }}
+    """)
+    expansion = expand([load_experiment(path)], seeds=[1], out=tmp_path / "out")
+    assert {r.variant for r in expansion.runs} == {"blobs"}
+    assert [s.variant for s in expansion.skipped] == ["mnist-here"]
+    assert "MNIST" in expansion.skipped[0].reason and "cvfl data download mnist" in expansion.skipped[0].reason
+    write_manifests([load_experiment(path)], expansion, tmp_path / "out")
+    manifest = json.loads((tmp_path / "out" / "data" / "experiment.json").read_text())
+    assert [v["skipped"] is not None for v in manifest["variants"]] == [False, True]
+
+
+def test_matching_bench_sizes_are_capped_for_smoke_runs(tmp_path):
+    experiment = resolve_experiments(["table4-matching-time"])[0]
+    runs = expand([experiment], seeds=[1, 2], out=tmp_path, max_vehicles=100).runs
+    assert len(runs) == 2 and max(runs[0].bench_params()["sizes"]) <= 100
+    assert [r.bench_params()["seed"] for r in runs] == [1, 2]
+
+
+@pytest.mark.parametrize(
+    "body, message",
+    [
+        ("[experiment]\nreproduces = 'x'\ntitle = 'x'\n[[variant]]\nname = 'a'\nconfig.radio.resource_blockz = 2\n",
+         "variant 'a'"),
+        ("[experiment]\nreproduces = 'x'\ntitle = 'x'\nalgorithms = ['fedprox']\n[[variant]]\nname = 'a'\n", "fedprox"),
+        ("[experiment]\nreproduces = 'x'\ntitle = 'x'\n[[variant]]\nname = 'a'\ncolour = 'red'\n", "colour"),
+        ("[experiment]\ntitle = 'x'\n[[variant]]\nname = 'a'\n", "reproduces"),
+        ("[experiment]\nreproduces = 'x'\ntitle = 'x'\n", "[[variant]]"),
+        ("[experiment]\nreproduces = 'x'\ntitle = 'x'\n[[variant]]\nname = 'a/b'\n", "name"),
+        ("[experiment]\nreproduces = 'x'\ntitle = 'x'\n[[variant]]\nname = 'a'\n[[variant]]\nname = 'a'\n", "duplicate"),
+        ("[experiment]\nreproduces = 'x'\ntitle = 'x'\nkind = 'matching-bench'\n[bench]\nsizez = [1]\n[[variant]]\nname = 'a'\n",
+         "sizez"),
+        ("[experiment\nreproduces = 'x'\n", "not valid TOML"),
+    ],
+)
+def test_malformed_experiment_files_raise_a_config_error_naming_the_problem(tmp_path, body, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(body)
+    with pytest.raises(ConfigError, match="bad.toml") as error:
+        load_experiment(path)
+    assert message in str(error.value)
+
+
+def test_unknown_experiment_names_are_refused():
+    with pytest.raises(ConfigError, match="unknown experiment 'fig99'.*fig3-parking-lot"):
+        resolve_experiments(["fig99"])
+
+
+# --------------------------------------------------------------------------- #
+# Running: resumable, failures isolated
+# --------------------------------------------------------------------------- #
+
+
+def test_finished_runs_are_skipped_and_half_written_or_changed_ones_redone(tmp_path):
+    experiment = load_experiment(blobs_experiment(tmp_path))
+    out = tmp_path / "out"
+    runs = expand([experiment], seeds=[1, 2], out=out).runs
+    first = run_experiments(runs)
+    assert len(first.ran) == 8 and not first.failed and not first.already_done  # 2 variants × 2 methods × 2 seeds
+
+    second = run_experiments(runs)
+    assert not second.ran and len(second.already_done) == 8
+
+    (runs[0].out_dir / "summary.json").unlink()  # killed before the end: metrics.jsonl is there, no summary
+    (runs[1].out_dir / "summary.json").write_text('{"half')  # killed while writing the summary
+    third = run_experiments(runs)
+    assert sorted(o.run.label for o in third.ran) == sorted([runs[0].label, runs[1].label])
+    assert all(run_status(r) == "done" for r in runs)
+
+    longer = expand([experiment], seeds=[1, 2], out=out, rounds=3).runs
+    assert all(run_status(r) == "stale" for r in longer)
+    fourth = run_experiments(longer)
+    assert len(fourth.ran) == 8 and len(fourth.stale) == 8
+    assert len((longer[0].out_dir / "metrics.jsonl").read_text().splitlines()) == 3
+
+
+def test_a_failing_run_is_reported_with_its_config_and_the_others_finish(tmp_path):
+    extra = """
+        [[variant]]
+        name = "broken"
+        config.run.task = "tests.test_experiments:make_broken_blobs"
+    """
+    experiment = load_experiment(blobs_experiment(tmp_path, extra))
+    runs = expand([experiment], seeds=[1], out=tmp_path / "out").runs
+    seen = []
+    report = run_experiments(runs, on_start=seen.append, on_done=lambda o: seen.append(o.run.label))
+    assert seen[0] == len(runs) == 6 and len(seen) == 7
+    assert [o.run.variant for o in report.failed] == ["broken", "broken"]
+    assert "caught fire" in report.failed[0].error
+    error = (report.failed[0].run.out_dir / "error.txt").read_text()
+    assert "caught fire" in error and "make_broken_blobs" in error and "Traceback" in error
+    assert all(run_status(r) == "done" for r in runs if r.variant != "broken")
+
+
+def _cvfl(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "cvfl.cli", *args], capture_output=True, text=True, timeout=300, **kw)
+
+
+def test_cli_runs_in_parallel_exits_non_zero_on_a_failure_and_resumes(tmp_path):
+    extra = """
+        [[variant]]
+        name = "broken"
+        config.run.task = "tests.test_experiments:make_broken_blobs"
+    """
+    path = blobs_experiment(tmp_path, extra)
+    out = tmp_path / "out"
+    cwd = Path(__file__).resolve().parent.parent  # so that workers import tests.test_experiments
+    result = _cvfl("experiment", "run", str(path), "--seeds", "2", "--jobs", "2", "--out", str(out), cwd=cwd)
+    assert result.returncode != 0, result.stderr
+    assert result.stderr.strip().splitlines()[-1].startswith("cvfl: error: 4 of 12 runs failed")
+    assert "FAILED blobs/broken/cvfl/seed1" in result.stderr and "caught fire" in result.stderr
+    assert str(out / "blobs" / "broken" / "cvfl" / "seed1" / "config.toml") in result.stderr.replace("\n", "")
+    assert "12 runs: 12 ran" in result.stdout and "4 failed" in result.stdout
+    for variant in ("four-rbs", "two-rbs"):
+        for seed in (1, 2):
+            assert (out / "blobs" / variant / "vanilla" / f"seed{seed}" / "summary.json").is_file()
+            assert (out / "blobs" / variant / "cvfl" / f"seed{seed}" / "summary.json").is_file()
+    log = [json.loads(line) for line in (out / "runs-log.jsonl").read_text().splitlines()]
+    assert log[-1]["failed"] == 4 and log[-1]["jobs"] == 2 and "--jobs 2" in log[-1]["command"]
+
+    again = _cvfl("experiment", "run", str(path), "--seeds", "2", "--jobs", "2", "--out", str(out), "-q", cwd=cwd)
+    assert again.returncode != 0 and "12 runs: 4 ran" in again.stdout and "8 already done" in again.stdout
+
+
+def test_list_shows_name_what_it_reproduces_and_configurations():
+    result = _cvfl("experiment", "list", env={"COLUMNS": "200", **_env()})
+    assert result.returncode == 0, result.stderr
+    for experiment in find_experiments():
+        line = next(line for line in result.stdout.splitlines() if experiment.name in line)
+        assert experiment.reproduces in line and f" {experiment.n_configurations} " in line
+
+
+def _env():
+    import os
+
+    return {k: v for k, v in os.environ.items() if k != "COLUMNS"}
+
+
+@pytest.mark.parametrize("args", [["experiment", "run", "fig99", "--out", "x"], ["report", "nowhere", "--out", "x"]])
+def test_bad_input_is_one_line_and_non_zero(args, tmp_path):
+    result = _cvfl(*args, cwd=tmp_path)
+    assert result.returncode != 0
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("cvfl: error:"), result.stderr
+
+
+def test_malformed_file_on_the_command_line_is_one_line(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[experiment]\nreproduces = 'x'\ntitle = 'x'\n[[variant]]\nname = 'a'\nconfig.radio.rb_sharing = 'sometimes'\n")
+    result = _cvfl("experiment", "run", str(bad), "--out", str(tmp_path / "out"))
+    assert result.returncode != 0
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "bad.toml" in lines[0] and "rb_sharing" in lines[0], result.stderr

@@ -1,0 +1,149 @@
+"""Integration: a real cvfl-server and real cvfl-vehicle processes over loopback gRPC."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from cvfl.common.config import dump_config, load_config
+from cvfl.common.datasets import DEBIAN_FASHION_MNIST_DIR
+from cvfl.launch import launch, stop_all
+from cvfl.simulation import run_simulation
+
+pytestmark = pytest.mark.skipif(not DEBIAN_FASHION_MNIST_DIR.is_dir(), reason="needs dataset-fashion-mnist")
+
+
+def _python(module):
+    return [sys.executable, "-c", f"from {module} import main; main()"]
+
+
+@pytest.fixture(scope="module")
+def shift_runs(tmp_path_factory):
+    """The same shift config, launched as 11 processes and simulated in-process."""
+    out = tmp_path_factory.mktemp("launch")
+    config = load_config(None, ["clustering.round=3", "clustering.fraction=1.0"], vehicles=10, rounds=4, seed=1, shift=True)
+    summary = launch(config, out / "net")
+    simulated, _ = run_simulation(config)
+    networked = [json.loads(line) for line in (out / "net" / "metrics.jsonl").read_text().splitlines()]
+    return config, summary, networked, simulated, out / "net"
+
+
+def test_launch_writes_the_same_outputs_as_simulate(shift_runs):
+    config, summary, networked, _, out = shift_runs
+    assert (out / "config.toml").is_file() and (out / "summary.json").is_file()
+    assert load_config(out / "config.toml") == config
+    assert json.loads((out / "summary.json").read_text())["final_test_accuracy"] == summary["final_test_accuracy"]
+    assert len(networked) == config.run.rounds
+
+
+def test_launch_equals_simulate_round_by_round(shift_runs):
+    _, _, networked, simulated, _ = shift_runs
+    for net, sim in zip(networked, simulated):
+        for key in ("cluster_heads", "members", "n_lost", "n_participants", "n_model_versions", "clustering_round"):
+            assert net[key] == sim[key], (net["round"], key)
+    assert abs(networked[-1]["test_accuracy"] - simulated[-1]["test_accuracy"]) <= 0.005
+
+
+def test_shift_run_crosses_t_c_and_ends_with_two_versions(shift_runs):
+    _, _, networked, _, _ = shift_runs
+    assert [m["n_model_versions"] for m in networked] == [1, 1, 2, 2]
+    assert networked[2]["clustering_round"]
+
+
+def test_members_reach_the_mec_only_through_their_head(shift_runs):
+    _, _, networked, _, _ = shift_runs
+    for m in networked:
+        if m["clustering_round"]:  # Step 5: raw updates straight from each vehicle
+            assert m["n_cluster_heads"] == 0 and all(contributors == [sender] for sender, contributors in m["uploads"])
+            continue
+        head_of = dict(m["members"])
+        assert {sender for sender, _ in m["uploads"]} <= set(m["cluster_heads"])
+        for sender, contributors in m["uploads"]:
+            assert contributors[0] == sender and all(head_of[c] == sender for c in contributors[1:])
+        assert sum(len(c) for _, c in m["uploads"]) > len(m["uploads"])  # some members did get through
+
+
+def test_links_that_break_early_make_every_member_late(tmp_path):
+    config = load_config(None, ["world.link_lifetime_factor=0.001"], vehicles=10, rounds=2, seed=3)
+    launch(config, tmp_path)
+    for m in (json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()):
+        assert m["n_members"] > 0
+        assert m["n_lost"] == m["n_members"]  # every member refused by its head, counted
+        assert m["n_participants"] == m["n_cluster_heads"]  # the heads' own updates still arrive
+
+
+class Run:
+    """A server and its vehicles started by hand, with the server's event stream."""
+
+    def __init__(self, tmp_path, config):
+        self.tmp, self.config = tmp_path, config
+        dump_config(config, tmp_path / "config.toml")
+        self.server = subprocess.Popen(
+            [*_python("cvfl.server.cli"), "--listen", "127.0.0.1:0", "--config", str(tmp_path / "config.toml"),
+             "--out", str(tmp_path / "out"), "--events", "--log-level", "INFO"], stdout=subprocess.PIPE, text=True,
+            stderr=open(tmp_path / "server.log", "w"))
+        self.address = self.next("listening")["address"]
+        self.vehicles = {k: self.start_vehicle(k) for k in range(config.run.vehicles)}
+
+    def start_vehicle(self, k):
+        return subprocess.Popen([*_python("cvfl.vehicle.cli"), "--server", self.address, "--vehicle-id", str(k), "--log-level", "INFO"],
+                                stderr=open(self.tmp / f"vehicle-{k}-{time.monotonic_ns()}.log", "w"))
+
+    def next(self, kind):
+        for line in self.server.stdout:
+            event = json.loads(line)
+            if event["event"] == kind:
+                return event
+            if event["event"] == "done" and kind != "done":
+                break
+        raise AssertionError(f"server ended before a {kind!r} event; see {self.tmp / 'server.log'}")
+
+    def close(self):
+        stop_all([self.server, *self.vehicles.values()])
+
+
+@pytest.fixture
+def fault_config():
+    # parking lot: every vehicle in range and never leaving, so all 10 are scheduled every round;
+    # 30 local epochs make training long enough to kill a vehicle in the middle of it.
+    return load_config(None, ["network.grace_s=10", "training.local_epochs=20"],
+                       scenario="parking-lot", vehicles=6, rounds=10, seed=2)
+
+
+@pytest.mark.parametrize("victim_role", ["member", "head"])
+def test_a_vehicle_killed_mid_round_is_lost_then_rejoins(tmp_path, fault_config, victim_role):
+    run = Run(tmp_path, fault_config)
+    try:
+        plan = run.next("plan")  # round 1
+        assert plan["round"] == 1
+        plan = run.next("plan")  # round 2: kill one vehicle as soon as instructions go out
+        roles = {v: role for v, role, _ in plan["vehicles"]}
+        victim = next(v for v, role in roles.items() if role == victim_role)
+        members_of_victim = [v for v, role, head in plan["vehicles"] if role == "member" and head == victim]
+        killed_at = time.monotonic()
+        os.kill(run.vehicles[victim].pid, signal.SIGKILL)
+        metrics = run.next("round")["metrics"]
+        assert metrics["round"] == 2
+        # the round ends within its wall-clock deadline (grace) plus the time to train
+        assert time.monotonic() - killed_at < fault_config.network.grace_s + 10
+        delivered = {c for _, contributors in metrics["uploads"] for c in contributors}
+        assert victim not in delivered
+        assert metrics["n_lost"] >= 1 + (len(members_of_victim) if victim_role == "head" else 0)
+        assert metrics["n_participants"] + metrics["n_lost"] == len(plan["vehicles"])
+        # the next round schedules without it
+        plan3 = run.next("plan")
+        assert victim not in {v for v, _, _ in plan3["vehicles"]}
+        # restarted, it joins again and is scheduled again (it may miss the broadcast under way)
+        run.vehicles[victim] = run.start_vehicle(victim)
+        while run.next("joined")["vehicle"] != victim:
+            pass
+        later = [run.next("plan") for _ in range(3)]
+        assert any(victim in {v for v, _, _ in p["vehicles"]} for p in later)
+        run.next("done")
+        assert run.server.wait(timeout=30) == 0
+    finally:
+        run.close()
