@@ -209,6 +209,26 @@ def bench_simulate(
     out_console.print(table)
 
 
+@bench_app.command("launch")
+def bench_launch(
+    vehicles: int = typer.Option(30, help="Vehicle processes."),
+    rounds: int = typer.Option(6, help="Rounds of each run."),
+    seed: int = typer.Option(0),
+    set_: opt.Set = None,
+) -> None:
+    """Compare networked rounds (cvfl launch) with in-process rounds (cvfl simulate); peak memory per process."""
+    from cvfl.bench.networked import run_networked_bench
+
+    cfg = load_config(None, set_ or [], vehicles=vehicles, rounds=rounds, seed=seed)
+    result = run_networked_bench(cfg)
+    table = Table(title=f"networked vs in-process: {vehicles} vehicles, {rounds} rounds")
+    table.add_column("measure")
+    table.add_column("value", justify="right")
+    for key, value in result.items():
+        table.add_row(key, f"{value:.3f}" if isinstance(value, float) else str(value))
+    out_console.print(table)
+
+
 def main() -> None:
     """Entry point: one clear line and a non-zero exit on bad input, never a traceback."""
     opt.run_app(app, "cvfl")

@@ -34,7 +34,6 @@ def test_two_tier_aggregation_equals_flat_fedavg(seed):
 
 
 def test_apply_updates_moves_each_version_by_its_own_updates_only():
-    rng = np.random.default_rng(0)
     base = {0: np.zeros(3, dtype=np.float32), 1: np.ones(3, dtype=np.float32)}
     updates = [Update(np.full(3, 2.0, dtype=np.float32), 10, 1)]
     result = apply_updates(base, updates)

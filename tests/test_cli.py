@@ -39,7 +39,30 @@ def test_download_from_a_mirror_with_wrong_files_is_refused_in_one_line(tmp_path
     assert not any((tmp_path / "cache").rglob("*.gz"))  # nothing half-written is left
 
 
-@pytest.mark.parametrize("program", ["cvfl.server.cli", "cvfl.vehicle.cli"])
-def test_networked_entry_points_say_not_yet(program):
-    result = subprocess.run([sys.executable, "-c", f"import {program} as m; m.main()"], capture_output=True, text=True)
-    assert result.returncode != 0 and "not yet" in result.stderr
+def _program(module, *args):
+    return subprocess.run([sys.executable, "-c", f"from {module} import main; main()", *args],
+                          capture_output=True, text=True, timeout=120)
+
+
+@pytest.mark.parametrize("module", ["cvfl.server.cli", "cvfl.vehicle.cli"])
+def test_networked_programs_have_complete_help(module):
+    result = _program(module, "--help")
+    assert result.returncode == 0 and "Usage" in result.stdout
+    for flag in (["--listen", "--vehicles", "--scenario", "--shift", "--seed", "--config", "--set", "--out"]
+                 if module == "cvfl.server.cli" else ["--server", "--vehicle-id", "--v2v-listen", "--data-dir"]):
+        assert flag in result.stdout
+
+
+@pytest.mark.parametrize(
+    "module, args, message",
+    [
+        ("cvfl.vehicle.cli", [], "Missing option '--server'"),
+        ("cvfl.server.cli", ["--set", "radio.nope=1"], "unknown key 'radio.nope'"),
+        ("cvfl.server.cli", ["--listen", "256.1.1.1:99999"], "cannot listen on 256.1.1.1:99999"),
+    ],
+)
+def test_networked_programs_bad_input_is_one_line(module, args, message):
+    result = _program(module, *args)
+    assert result.returncode != 0
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], result.stderr

@@ -350,6 +350,11 @@ def load_dataset(name: str, data_dir: str | os.PathLike[str] | None = None) -> I
     return _load_directory(name, directory, _file_stamp(directory))
 
 
+def clear_cache() -> None:
+    """Forget the parsed data sets held in-process (a vehicle process needs only its own samples)."""
+    _load_directory.cache_clear()
+
+
 @functools.lru_cache(maxsize=8)
 def _load_directory(
     name: str, directory: Path, stamp: tuple[tuple[str, int, int], ...]

@@ -52,6 +52,8 @@ class Task(Protocol):
     def evaluate(self, model: nn.Module, features: torch.Tensor, labels: torch.Tensor) -> float:
         """Return the accuracy of ``model`` on (features, labels), in [0, 1]."""
 
+    # Optional: ``release()`` frees the data set once a vehicle holds its own samples.
+
 
 def sgd_train(
     model: nn.Module,
@@ -102,17 +104,23 @@ class ImageTask:
         self.num_classes = int(dataset.num_classes)
         self.train_labels = np.asarray(dataset.train_labels, dtype=np.int64)
         self.test_labels = np.asarray(dataset.test_labels, dtype=np.int64)
-        # Scaled once to [0, 1] floats; vehicles index into these shared tensors.
-        self._inputs = {
-            "train": torch.from_numpy(np.asarray(dataset.train_images, dtype=np.float32).reshape(-1, 784) / 255.0),
-            "test": torch.from_numpy(np.asarray(dataset.test_images, dtype=np.float32).reshape(-1, 784) / 255.0),
-        }
+        # Kept as the data set's uint8 arrays (shared, not copied); only the requested
+        # rows become floats, so a vehicle process holds its own samples in float32 only.
+        self._images = {"train": dataset.train_images, "test": dataset.test_images}
 
     def build_model(self) -> nn.Module:
         return build_model(self.model_name, self.num_classes)
 
     def features(self, split: str, indices: np.ndarray) -> torch.Tensor:
-        return self._inputs[split][torch.from_numpy(np.asarray(indices, dtype=np.int64))]
+        rows = self._images[split][np.asarray(indices, dtype=np.int64)].reshape(-1, 784)
+        return torch.from_numpy(rows.astype(np.float32) / np.float32(255.0))
+
+    def release(self) -> None:
+        """Drop the data set; ``features`` cannot be called afterwards (train/evaluate still work)."""
+        from cvfl.common.datasets import clear_cache
+
+        self._images = {}
+        clear_cache()
 
     train = staticmethod(sgd_train)
     evaluate = staticmethod(accuracy)

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import os
+
+# gRPC core logs its own errors to stderr; ours say the same in one line. GRPC_VERBOSITY=debug restores them.
+os.environ.setdefault("GRPC_VERBOSITY", "NONE")
+
 import json
 import logging
 import sys
@@ -13,6 +18,7 @@ import typer
 from cvfl import cli_options as opt
 from cvfl.common.config import dumps_config
 from cvfl.common.errors import CvflError
+from cvfl.common.memory import memory_line
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False,
                   help="The MEC server: publishes the task, schedules, matches, aggregates.")
@@ -73,6 +79,7 @@ def serve(
     finally:
         fleet.shutdown()
         server.stop(grace=2.0).wait()
+        logging.getLogger("cvfl.server").warning(memory_line("server"))
 
 
 def _emitter(events: bool):

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import os
+
+# gRPC core logs its own errors to stderr; ours say the same in one line. GRPC_VERBOSITY=debug restores them.
+os.environ.setdefault("GRPC_VERBOSITY", "NONE")
+
 import logging
 import sys
 from typing import Optional

@@ -8,7 +8,6 @@ assignment the server and ``cvfl simulate`` derive). Only updates travel.
 from __future__ import annotations
 
 import logging
-import resource
 from concurrent.futures import ThreadPoolExecutor
 
 import grpc
@@ -17,6 +16,7 @@ import torch
 
 from cvfl.common.aggregation import fedavg
 from cvfl.common.config import loads_config
+from cvfl.common.memory import memory_line
 from cvfl.common.population import make_population
 from cvfl.common.task import load_task
 from cvfl.common.wire import PROTOCOL_VERSION, channel_options, read_tensor, update_chunks
@@ -61,6 +61,8 @@ class VehicleProcess:
         task = load_task(config)
         data = make_population(config, task).vehicles[self.vehicle_id]
         self.agent = VehicleAgent(data, task, config.training, config.run.seed)
+        if hasattr(task, "release"):
+            task.release()  # the agent holds its own samples; the whole data set need not stay in memory
         self.model = task.build_model()
         # torch loads its compiler stack when the first optimizer is built (~1 s): do it now, not in round 1
         torch.optim.SGD(self.model.parameters(), lr=0.1)
@@ -83,8 +85,7 @@ class VehicleProcess:
         finally:
             v2v.stop(grace=1.0)
             channel.close()
-            peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-            log.warning("vehicle %d: peak RSS %.1f MiB", self.vehicle_id, peak_mib)
+            log.warning(memory_line(f"vehicle {self.vehicle_id}"))
 
     def _fetch(self, round_index: int, version: int) -> np.ndarray:
         chunks = self.mec.FetchModel(pb.FetchModelRequest(protocol_version=PROTOCOL_VERSION, round=round_index,
