@@ -10,7 +10,7 @@ install: .installed
 	touch .installed
 
 demo: install
-	cvfl simulate --rounds 10 --out runs/demo
+	cvfl launch --vehicles 10 --rounds 5 --out runs/demo
 
 test: install
 	$(PYTHON) -m pytest
