@@ -37,7 +37,11 @@ def resolve(config: Optional[Path], overrides: Optional[list[str]], data_dir: Op
 def run_app(app: typer.Typer, prog: str) -> None:
     """Run a typer app: one clear line and a non-zero exit on bad input, never a traceback."""
     try:
-        app(standalone_mode=False, prog_name=prog)
+        # Without standalone mode, typer returns (not raises) an exit code, e.g. 130 after Ctrl-C.
+        code = app(standalone_mode=False, prog_name=prog)
+        if isinstance(code, int) and code != 0:
+            print(f"{prog}: interrupted" if code == 130 else f"{prog}: exit {code}", file=sys.stderr)
+            sys.exit(code)
     except typer.Exit as exc:
         sys.exit(exc.exit_code)
     except (typer.Abort, KeyboardInterrupt):

@@ -147,3 +147,42 @@ def test_a_vehicle_killed_mid_round_is_lost_then_rejoins(tmp_path, fault_config,
         assert run.server.wait(timeout=30) == 0
     finally:
         run.close()
+
+
+def _alive(pids):
+    alive = []
+    for pid in pids:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            continue
+        # a zombie is gone for good; only running processes count
+        state = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0] if os.path.exists(f"/proc/{pid}/stat") else "X"
+        if state != "Z":
+            alive.append(pid)
+    return alive
+
+
+def _descendants(pid):
+    children = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True).stdout.split()
+    return [int(c) for c in children] + [d for c in children for d in _descendants(int(c))]
+
+
+@pytest.mark.parametrize("whole_group", [True, False])
+def test_ctrl_c_on_launch_leaves_no_process_behind(tmp_path, whole_group):
+    launcher = subprocess.Popen(
+        [sys.executable, "-m", "cvfl.cli", "launch", "--vehicles", "10", "--rounds", "50", "--out", str(tmp_path), "-q"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.monotonic() + 120
+    while not (tmp_path / "metrics.jsonl").is_file() or not (tmp_path / "metrics.jsonl").read_text():
+        assert time.monotonic() < deadline and launcher.poll() is None, "the run never started a round"
+        time.sleep(0.2)
+    children = _descendants(launcher.pid)
+    assert len(children) >= 11  # the server and ten vehicles
+    if whole_group:  # a terminal's Ctrl-C reaches every process of the foreground group
+        os.killpg(launcher.pid, signal.SIGINT)
+    else:  # only the launcher is interrupted: it must stop its children itself
+        launcher.send_signal(signal.SIGINT)
+    assert launcher.wait(timeout=60) != 0
+    assert "Traceback" not in launcher.stderr.read()
+    assert _alive(children) == []

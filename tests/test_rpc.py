@@ -68,41 +68,63 @@ def _upload(stub, header, delta):
     return stub.Upload(update_chunks(header, delta), timeout=5)
 
 
-def test_each_bad_upload_is_refused_and_the_aggregate_is_unchanged(mec):
-    fleet, stub, channel, base = mec
-    bad = grpc.StatusCode
-    raw_upload = channel.stream_unary("/cvfl.v1.Mec/Upload")
-    _expect(lambda: raw_upload(iter([b"\xff\xff\xff"]), timeout=5), bad.INVALID_ARGUMENT, "not a valid cvfl.v1.UpdateChunk")
-    _expect(lambda: _upload(stub, _header(4), _delta(1, P + 1)), bad.INVALID_ARGUMENT, "does not match the model's (64,)")
-    _expect(lambda: _upload(stub, _header(4), _delta(1).astype(np.float64)), bad.INVALID_ARGUMENT, "dtype 'float64'")
-    nan = _delta(1)
-    nan[5] = np.nan
-    _expect(lambda: _upload(stub, _header(4), nan), bad.INVALID_ARGUMENT, "NaN or Inf")
-    huge = pb.UpdateChunk(header=_header(4), data=b"\0" * (2 * LIMIT))
-    _expect(lambda: channel.stream_unary("/cvfl.v1.Mec/Upload")(iter([huge.SerializeToString()]), timeout=5),
-            bad.RESOURCE_EXHAUSTED, "larger than max")
-    _expect(lambda: _upload(stub, _header(9), _delta(1)), bad.NOT_FOUND, "unknown vehicle id 9")
-    _expect(lambda: _upload(stub, _header(4, round_index=2), _delta(1)), bad.FAILED_PRECONDITION, "stale round 2")
-    _expect(lambda: _upload(stub, _header(4, round_index=4), _delta(1)), bad.FAILED_PRECONDITION, "future round 4")
-    _expect(lambda: _upload(stub, _header(4, protocol=2), _delta(1)), bad.FAILED_PRECONDITION, "speaks cvfl protocol v2")
-    _expect(lambda: _upload(stub, _header(1), _delta(1)), bad.FAILED_PRECONDITION,
-            "members send their update to their cluster-head")
-    _expect(lambda: _upload(stub, _header(4, version=1), _delta(1)), bad.INVALID_ARGUMENT, "model version 0")
-    _expect(lambda: _upload(stub, _header(0, num_samples=999, contributors=[0, 1]), _delta(2)), bad.INVALID_ARGUMENT,
-            "not the contributors' total 300")
-    _expect(lambda: _upload(stub, _header(0, num_samples=500, contributors=[0, 3]), _delta(2)), bad.INVALID_ARGUMENT,
-            "name only its planned members [1, 2]")
-    _expect(lambda: _upload(stub, _header(3), _delta(3)), bad.DEADLINE_EXCEEDED, "deadline missed")
-    # the service still serves: the good uploads go through, once
-    _upload(stub, _header(0, num_samples=600, contributors=[0, 1, 2]), _delta(2))
-    _upload(stub, _header(4), _delta(4))
-    _expect(lambda: _upload(stub, _header(4), _delta(4)), bad.ALREADY_EXISTS, "already uploaded")
-    _expect(lambda: _upload(stub, _header(3), _delta(3)), bad.ALREADY_EXISTS, "already uploaded")
+def _nan_delta():
+    delta = _delta(1)
+    delta[5] = np.nan
+    return delta
 
-    assert sorted(fleet.received) == [0, 4] and fleet.refused == {3}
+
+def _raw_upload(channel, *messages):
+    return channel.stream_unary("/cvfl.v1.Mec/Upload")(iter(messages), timeout=5)
+
+
+C = grpc.StatusCode
+BAD_UPLOADS = {
+    "undecodable bytes": (lambda s, ch: _raw_upload(ch, b"\xff\xff\xff"), C.INVALID_ARGUMENT, "not a valid cvfl.v1.UpdateChunk"),
+    "wrong shape": (lambda s, ch: _upload(s, _header(4), _delta(1, P + 1)), C.INVALID_ARGUMENT, "does not match the model's (64,)"),
+    "wrong dtype": (lambda s, ch: _upload(s, _header(4), _delta(1).astype(np.float64)), C.INVALID_ARGUMENT, "dtype 'float64'"),
+    "NaN": (lambda s, ch: _upload(s, _header(4), _nan_delta()), C.INVALID_ARGUMENT, "NaN or Inf"),
+    "Inf": (lambda s, ch: _upload(s, _header(4), np.full(P, np.inf, np.float32)), C.INVALID_ARGUMENT, "NaN or Inf"),
+    "over the size limit": (lambda s, ch: _raw_upload(ch, pb.UpdateChunk(header=_header(4), data=b"\0" * (2 * LIMIT)).SerializeToString()),
+                            C.RESOURCE_EXHAUSTED, "larger than max"),
+    "unknown vehicle id": (lambda s, ch: _upload(s, _header(9), _delta(1)), C.NOT_FOUND, "unknown vehicle id 9"),
+    "stale round": (lambda s, ch: _upload(s, _header(4, round_index=2), _delta(1)), C.FAILED_PRECONDITION, "stale round 2"),
+    "future round": (lambda s, ch: _upload(s, _header(4, round_index=4), _delta(1)), C.FAILED_PRECONDITION, "future round 4"),
+    "other protocol version": (lambda s, ch: _upload(s, _header(4, protocol=2), _delta(1)), C.FAILED_PRECONDITION, "speaks cvfl protocol v2"),
+    "member bypassing its head": (lambda s, ch: _upload(s, _header(1), _delta(1)), C.FAILED_PRECONDITION,
+                                  "members send their update to their cluster-head"),
+    "wrong model version": (lambda s, ch: _upload(s, _header(4, version=1), _delta(1)), C.INVALID_ARGUMENT, "model version 0"),
+    "false sample total": (lambda s, ch: _upload(s, _header(0, num_samples=999, contributors=[0, 1]), _delta(2)),
+                           C.INVALID_ARGUMENT, "not the contributors' total 300"),
+    "contributor not in the cluster": (lambda s, ch: _upload(s, _header(0, num_samples=500, contributors=[0, 3]), _delta(2)),
+                                       C.INVALID_ARGUMENT, "name only its planned members [1, 2]"),
+    "past its emulated deadline": (lambda s, ch: _upload(s, _header(3), _delta(3)), C.DEADLINE_EXCEEDED, "deadline missed"),
+}
+GOOD = [(_header(0, num_samples=600, contributors=[0, 1, 2]), 2), (_header(4), 4)]
+
+
+@pytest.mark.parametrize("case", list(BAD_UPLOADS))
+def test_a_bad_upload_is_refused_and_changes_nothing(mec, case):
+    fleet, stub, channel, base = mec
+    send, code, text = BAD_UPLOADS[case]
+    _expect(lambda: send(stub, channel), code, text)
+    # the service still serves, and aggregates exactly the good uploads
+    for header, seed in GOOD:
+        _upload(stub, header, _delta(seed))
+    assert sorted(fleet.received) == [0, 4]
     received = [fleet.received[k].update for k in sorted(fleet.received)]
     expected = [Update(_delta(2), 600), Update(_delta(4), 500)]
     np.testing.assert_array_equal(apply_updates({0: base[0]}, received)[0], apply_updates({0: base[0]}, expected)[0])
+
+
+def test_a_duplicate_upload_is_refused(mec):
+    fleet, stub, _, _ = mec
+    _upload(stub, _header(4), _delta(4))
+    _expect(lambda: _upload(stub, _header(4), _delta(5)), C.ALREADY_EXISTS, "already uploaded")
+    np.testing.assert_array_equal(fleet.received[4].update.delta, _delta(4))  # the first one stands
+    _expect(lambda: _upload(stub, _header(3), _delta(3)), C.DEADLINE_EXCEEDED, "deadline missed")
+    _expect(lambda: _upload(stub, _header(3), _delta(3)), C.ALREADY_EXISTS, "already uploaded")
+    assert fleet.refused == {3}
 
 
 def test_bad_join_and_feedback(mec):
