@@ -205,3 +205,24 @@ def test_head_waits_for_a_member_that_is_still_coming(head):
     sender.join()
     assert list(accepted) == [1]
     assert fedavg([accepted[1][0]]).num_samples == 200
+
+
+def test_join_assigns_free_ids_and_fills_in_the_callers_address():
+    fleet = RemoteFleet("", P, 10, vehicles=3, grace_s=1.0, max_message_bytes=LIMIT)
+    server, port = serve(fleet, "127.0.0.1:0", LIMIT)
+    try:
+        with grpc.insecure_channel(f"127.0.0.1:{port}") as channel:
+            stub = rpc.MecStub(channel)
+            stub.Join(pb.JoinRequest(protocol_version=1, vehicle_id=1, v2v_address="10.0.0.9:7000"))
+            ids = [stub.Join(pb.JoinRequest(protocol_version=1, vehicle_id=-1, v2v_address="0.0.0.0:7001")).vehicle_id
+                   for _ in range(2)]
+            assert ids == [0, 2]
+            # joined but not yet subscribed (still loading its data): the ids stay taken
+            _expect(lambda: stub.Join(pb.JoinRequest(protocol_version=1, vehicle_id=-1, v2v_address="0.0.0.0:1")),
+                    C.RESOURCE_EXHAUSTED, "all 3 vehicle ids are taken")
+            assert fleet.links[0].v2v_address == "127.0.0.1:7001"  # where the server saw it come from
+            assert fleet.links[1].v2v_address == "10.0.0.9:7000"  # an explicit address is kept
+            _expect(lambda: stub.Join(pb.JoinRequest(protocol_version=1, vehicle_id=0, v2v_address="nowhere")),
+                    C.INVALID_ARGUMENT, "host:port")
+    finally:
+        server.stop(None)

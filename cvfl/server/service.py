@@ -46,7 +46,8 @@ class VehicleLink:
     vehicle_id: int
     v2v_address: str
     instructions: queue.Queue = field(default_factory=queue.Queue)
-    connected: bool = False
+    connected: bool = False  # subscribed now
+    gone: bool = False  # its subscription ended: the id is free again
 
 
 class RemoteFleet:
@@ -94,20 +95,30 @@ class RemoteFleet:
     def _join(self, raw: bytes, context) -> pb.JoinReply:
         request = parse(pb.JoinRequest, raw)
         check_protocol(request.protocol_version, f"vehicle {request.vehicle_id}")
-        if not 0 <= request.vehicle_id < self.max_vehicles:
+        host, _, port = request.v2v_address.rpartition(":")
+        if not port.isdigit():
             raise Rejected(grpc.StatusCode.INVALID_ARGUMENT,
-                           f"vehicle id {request.vehicle_id} is out of range: this run has ids 0..{self.max_vehicles - 1}")
-        if not request.v2v_address:
-            raise Rejected(grpc.StatusCode.INVALID_ARGUMENT, "join needs the vehicle's V2V address (host:port)")
+                           f"join needs the vehicle's V2V address as host:port, got {request.v2v_address!r}")
+        if host in ("", "0.0.0.0", "[::]"):
+            host = peer_host(context.peer())  # reachable at the address it called from
         with self._cond:
-            old = self.links.get(request.vehicle_id)
+            vehicle_id = request.vehicle_id
+            if vehicle_id == -1:
+                free = [k for k in range(self.max_vehicles) if k not in self.links or self.links[k].gone]
+                if not free:
+                    raise Rejected(grpc.StatusCode.RESOURCE_EXHAUSTED, f"all {self.max_vehicles} vehicle ids are taken")
+                vehicle_id = free[0]
+            elif not 0 <= vehicle_id < self.max_vehicles:
+                raise Rejected(grpc.StatusCode.INVALID_ARGUMENT,
+                               f"vehicle id {vehicle_id} is out of range: this run has ids 0..{self.max_vehicles - 1}")
+            old = self.links.get(vehicle_id)
             if old is not None:
                 old.instructions.put(None)  # end a previous incarnation's subscription
-            self.links[request.vehicle_id] = VehicleLink(request.vehicle_id, request.v2v_address)
+            self.links[vehicle_id] = VehicleLink(vehicle_id, f"{host}:{port}")
             self._cond.notify_all()
-        log.info("vehicle %d joined (V2V at %s)", request.vehicle_id, request.v2v_address)
+        log.info("vehicle %d joined (V2V at %s:%s)", vehicle_id, host, port)
         return pb.JoinReply(protocol_version=PROTOCOL_VERSION, config_toml=self.config_toml,
-                            num_parameters=self.num_parameters)
+                            num_parameters=self.num_parameters, vehicle_id=vehicle_id)
 
     def _subscribe(self, raw: bytes, context) -> Iterator[pb.Instruction]:
         request = parse(pb.SubscribeRequest, raw)
@@ -130,7 +141,7 @@ class RemoteFleet:
                     return
         finally:
             with self._cond:
-                link.connected = False
+                link.connected, link.gone = False, True
                 self._cond.notify_all()
             log.info("vehicle %d disconnected", link.vehicle_id)
 
@@ -303,6 +314,12 @@ class RemoteFleet:
         with self._cond:
             for link in self.links.values():
                 link.instructions.put(pb.Instruction(kind=pb.Instruction.SHUTDOWN, round=self.round))
+
+
+def peer_host(peer: str) -> str:
+    """Return the host part of a gRPC peer string ("ipv4:10.0.0.2:5123", "ipv6:[::1]:5123")."""
+    address = peer.split(":", 1)[1] if peer.startswith(("ipv4:", "ipv6:")) else peer
+    return address.rsplit(":", 1)[0]
 
 
 def serve(fleet: RemoteFleet, listen: str, max_message_bytes: int, extra_workers: int = 16) -> tuple[grpc.Server, int]:

@@ -26,14 +26,16 @@ class JoinRequest(_message.Message):
     def __init__(self, protocol_version: _Optional[int] = ..., vehicle_id: _Optional[int] = ..., v2v_address: _Optional[str] = ...) -> None: ...
 
 class JoinReply(_message.Message):
-    __slots__ = ("protocol_version", "config_toml", "num_parameters")
+    __slots__ = ("protocol_version", "config_toml", "num_parameters", "vehicle_id")
     PROTOCOL_VERSION_FIELD_NUMBER: _ClassVar[int]
     CONFIG_TOML_FIELD_NUMBER: _ClassVar[int]
     NUM_PARAMETERS_FIELD_NUMBER: _ClassVar[int]
+    VEHICLE_ID_FIELD_NUMBER: _ClassVar[int]
     protocol_version: int
     config_toml: str
     num_parameters: int
-    def __init__(self, protocol_version: _Optional[int] = ..., config_toml: _Optional[str] = ..., num_parameters: _Optional[int] = ...) -> None: ...
+    vehicle_id: int
+    def __init__(self, protocol_version: _Optional[int] = ..., config_toml: _Optional[str] = ..., num_parameters: _Optional[int] = ..., vehicle_id: _Optional[int] = ...) -> None: ...
 
 class SubscribeRequest(_message.Message):
     __slots__ = ("protocol_version", "vehicle_id")

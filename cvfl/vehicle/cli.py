@@ -24,7 +24,7 @@ app = typer.Typer(add_completion=False, pretty_exceptions_enable=False,
 @app.command()
 def run(
     server: str = typer.Option(..., help="HOST:PORT of the cvfl-server."),
-    vehicle_id: int = typer.Option(..., help="This vehicle's id, 0 … K−1."),
+    vehicle_id: str = typer.Option(..., help="This vehicle's id, 0 … K−1, or 'auto' (the server assigns a free one)."),
     v2v_listen: str = typer.Option("127.0.0.1:0", help="HOST:PORT for this vehicle's V2V service (port 0: any)."),
     v2v_advertise: Optional[str] = typer.Option(None, help="HOST:PORT other vehicles use to reach it (default: --v2v-listen's host)."),
     data_dir: opt.DataDir = None,
@@ -34,7 +34,10 @@ def run(
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(name)s %(message)s", stream=sys.stderr)
     from cvfl.vehicle.client import VehicleProcess
 
-    process = VehicleProcess(server, vehicle_id, v2v_listen, v2v_advertise, str(data_dir) if data_dir else None)
+    if vehicle_id != "auto" and not vehicle_id.isdigit():
+        raise CvflError(f"--vehicle-id must be a non-negative integer or 'auto', got {vehicle_id!r}")
+    number = -1 if vehicle_id == "auto" else int(vehicle_id)
+    process = VehicleProcess(server, number, v2v_listen, v2v_advertise, str(data_dir) if data_dir else None)
     try:
         process.run()
     except grpc.RpcError as exc:

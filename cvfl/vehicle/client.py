@@ -54,6 +54,7 @@ class VehicleProcess:
         address = self.v2v_advertise or f"{host}:{port}"
         reply = self.mec.Join(pb.JoinRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id,
                                              v2v_address=address), wait_for_ready=True, timeout=self.join_timeout_s)
+        self.vehicle_id = head.vehicle_id = reply.vehicle_id  # the server assigns it when we asked with −1
         config = loads_config(reply.config_toml)
         if self.data_dir:
             config.run.data_dir = self.data_dir
