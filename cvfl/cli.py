@@ -85,12 +85,13 @@ def launch(
     data_dir: opt.DataDir = None,
     config: opt.ConfigFile = None,
     set_: opt.Set = None,
+    time_scale: opt.TimeScale = None,
     out: opt.Out = Path("runs/launch"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Run the same process as `cvfl simulate` as real processes: one cvfl-server and N cvfl-vehicle on loopback."""
     cfg = opt.resolve(config, set_, data_dir, scenario=scenario, dataset=dataset, model=model, algorithm=algorithm,
-                      shift=shift, rounds=rounds, vehicles=vehicles, seed=seed)
+                      shift=shift, rounds=rounds, vehicles=vehicles, seed=seed, time_scale=time_scale)
     from cvfl.common.datasets import locate_dataset
     from cvfl.launch import launch as run_launch
 

@@ -24,14 +24,20 @@ ConfigFile = Annotated[Optional[Path], typer.Option("--config", help="TOML confi
 Set = Annotated[
     Optional[list[str]], typer.Option("--set", help="Override any config key, dotted (repeatable): --set radio.resource_blocks=3")
 ]
+TimeScale = Annotated[
+    Optional[float],
+    typer.Option(help="Also wait the emulated durations × this factor (1 = real time; sets network.time_scale)."),
+]
 Out = Annotated[Path, typer.Option(help="Output directory: config.toml, metrics.jsonl, summary.json.")]
 
 
-def resolve(config: Optional[Path], overrides: Optional[list[str]], data_dir: Optional[Path], **run_options) -> Config:
+def resolve(config: Optional[Path], overrides: Optional[list[str]], data_dir: Optional[Path],
+            time_scale: Optional[float] = None, **run_options) -> Config:
     """Return the config from file, flags and ``--set`` overrides (flags given as None are unset)."""
     if data_dir is not None:
         run_options["data_dir"] = str(data_dir)
-    return load_config(config, overrides or [], **run_options)
+    extra = [f"network.time_scale={time_scale}"] if time_scale is not None else []
+    return load_config(config, extra + (overrides or []), **run_options)
 
 
 def run_app(app: typer.Typer, prog: str) -> None:

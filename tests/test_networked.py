@@ -186,3 +186,15 @@ def test_ctrl_c_on_launch_leaves_no_process_behind(tmp_path, whole_group):
     assert launcher.wait(timeout=60) != 0
     assert "Traceback" not in launcher.stderr.read()
     assert _alive(children) == []
+
+
+def test_time_scale_makes_rounds_last_their_emulated_duration(tmp_path):
+    config = load_config(None, ["network.time_scale=0.5"], vehicles=4, rounds=2, seed=4)
+    launch(config, tmp_path)
+    networked = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    simulated, _ = run_simulation(config)  # in-process ignores time_scale: same schedule, no waiting
+    for net, sim in zip(networked, simulated):
+        assert net["emulated_seconds"] > 1.0  # δ = 2 s alone makes a round last seconds
+        assert net["wall_seconds"] >= 0.9 * 0.5 * net["emulated_seconds"]
+        assert (net["cluster_heads"], net["members"], net["n_lost"]) == (sim["cluster_heads"], sim["members"], sim["n_lost"])
+    assert all(m["wall_seconds"] < 0.5 * m["emulated_seconds"] for m in simulated)

@@ -142,6 +142,8 @@ class NetworkConfig:
     grace_s: float = 30.0  # wall-clock slack of every wait (feedback, uploads); a head waits half
     join_timeout_s: float = 300.0  # how long the server waits for --vehicles to join
     max_message_bytes: int = 4 * 1024 * 1024  # gRPC message limit; larger tensors are chunked
+    # > 0: processes also wait the emulated durations × this factor (1 = real time), for demos
+    time_scale: float = 0.0
 
 
 @dataclass
@@ -220,6 +222,7 @@ _MINIMUM = {
     ("network", "grace_s"): (0, False),
     ("network", "join_timeout_s"): (0, False),
     ("network", "max_message_bytes"): (1024, True),
+    ("network", "time_scale"): (0, True),
 }
 
 

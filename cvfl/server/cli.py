@@ -38,6 +38,7 @@ def serve(
     data_dir: opt.DataDir = None,
     config: opt.ConfigFile = None,
     set_: opt.Set = None,
+    time_scale: opt.TimeScale = None,
     out: opt.Out = Path("runs/server"),
     events: bool = typer.Option(False, help="Print one JSON line per event on stdout (for cvfl launch)."),
     log_level: str = typer.Option("WARNING", help="Python logging level."),
@@ -45,13 +46,14 @@ def serve(
     """Run the CVFL round engine against remote cvfl-vehicle processes (waits for --vehicles to join)."""
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(name)s %(message)s", stream=sys.stderr)
     cfg = opt.resolve(config, set_, data_dir, scenario=scenario, dataset=dataset, model=model, algorithm=algorithm,
-                      shift=shift, rounds=rounds, vehicles=vehicles, seed=seed)
+                      shift=shift, rounds=rounds, vehicles=vehicles, seed=seed, time_scale=time_scale)
     from cvfl.server.service import RemoteFleet, serve as start
     from cvfl.simulation import build_engine, prepare_run, run_engine
 
     setup = prepare_run(cfg)
     fleet = RemoteFleet(dumps_config(cfg), len(setup.initial_params), setup.task.num_classes, cfg.run.vehicles,
                         cfg.network.grace_s, cfg.network.max_message_bytes)
+    fleet.time_scale = cfg.network.time_scale
     try:
         server, port = start(fleet, listen, cfg.network.max_message_bytes)
     except (OSError, RuntimeError) as exc:

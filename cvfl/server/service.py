@@ -72,6 +72,7 @@ class RemoteFleet:
         self.received: dict[int, Received] = {}
         self.refused: set[int] = set()
         self.losses: dict[int, float] = {}
+        self.time_scale = 0.0  # network.time_scale: vehicles wait the emulated durations × this
         self.on_plan = None  # optional callback(RoundPlan) before a round's instructions go out
         self.on_join = None  # optional callback(vehicle_id) once a (re)joined vehicle subscribes
 
@@ -287,7 +288,10 @@ class RemoteFleet:
             def done() -> bool:
                 return all(k in self.received or k in self.refused or not self._is_connected(k) for k in uploaders)
 
-            self._cond.wait_for(done, timeout=self.grace_s)
+            # The round's emulated timeline (scaled, when processes wait it) plus the grace.
+            ends = [min(p.arrival_s, p.deadline_s) for p in plan.vehicles if p.role in UPLOADING_ROLES]
+            emulated_s = max((e for e in ends if np.isfinite(e)), default=0.0)
+            self._cond.wait_for(done, timeout=self.time_scale * emulated_s + self.grace_s)
             self.phase = "idle"
             received = [self.received[k] for k in sorted(self.received)]
             delivered = {c for r in received for c in r.contributors}

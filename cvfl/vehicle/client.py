@@ -8,6 +8,7 @@ assignment the server and ``cvfl simulate`` derive). Only updates travel.
 from __future__ import annotations
 
 import logging
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 import grpc
@@ -72,6 +73,7 @@ class VehicleProcess:
         head.plan_wait_s = config.network.grace_s / 2
         self.head = head
         self.grace_s = config.network.grace_s
+        self.time_scale = config.network.time_scale
         log.info("vehicle %d joined, V2V at %s, %d samples", self.vehicle_id, address, data.num_samples)
         try:
             stream = self.mec.Subscribe(pb.SubscribeRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id))
@@ -103,7 +105,13 @@ class VehicleProcess:
             batch_seconds=self.agent.data.batch_seconds, preferences=[float(p) for p in preferences],
         ))
 
+    def _wait_emulated(self, start: float, emulated_s: float) -> None:
+        """With network.time_scale > 0, sleep until the scaled emulated time ``emulated_s`` of the round."""
+        if self.time_scale > 0 and np.isfinite(emulated_s):
+            time.sleep(max(0.0, start + self.time_scale * emulated_s - time.monotonic()))
+
     def _train(self, instruction: pb.Instruction) -> None:
+        start = time.monotonic()
         plan, round_index = instruction.plan, instruction.round
         self.head.begin(round_index, plan)  # before training: members may be quicker than us
         params = self._fetch(round_index, plan.model_version)
@@ -111,11 +119,13 @@ class VehicleProcess:
         header = pb.UpdateHeader(protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id, round=round_index,
                                  model_version=plan.model_version, num_samples=update.num_samples, train_loss=loss)
         if plan.role == "member":
+            self._wait_emulated(start, plan.arrival_s)
             with grpc.insecure_channel(plan.head_address, options=channel_options(4 * 1024 * 1024)) as channel:
                 self._call(rpc.V2VStub(channel).Submit, update_chunks(header, update.delta))
             return
         if plan.role == "head":
-            accepted = self.head.collect(plan.member_wait_s)
+            collect_wait_s = max(0.0, start + self.time_scale * plan.collect_deadline_s - time.monotonic())
+            accepted = self.head.collect(collect_wait_s + plan.member_wait_s)
             members = sorted(accepted)
             update = fedavg([update] + [accepted[m][0] for m in members])
             header.num_samples = update.num_samples
@@ -124,6 +134,7 @@ class VehicleProcess:
             header.contributors.extend([self.vehicle_id, *members])
         else:
             header.contributors.append(self.vehicle_id)
+        self._wait_emulated(start, plan.arrival_s)
         self._call(self.mec.Upload, update_chunks(header, update.delta))
 
     def _call(self, method, request) -> None:
