@@ -49,3 +49,12 @@ def test_shift_clustering_with_part_of_the_fleet_missing():
     raw = {p.vehicle_id for p in engine.fleet.plans[1].vehicles}
     assert raw == set(range(2, 12)) and all(p.role == "raw" for p in engine.fleet.plans[1].vehicles)
     assert history[-1]["n_model_versions"] == 2
+
+
+def test_a_step5_round_nobody_answered_is_retried_next_round():
+    config = load_config(None, ["clustering.round=2", "clustering.fraction=1.0"], rounds=4, vehicles=12, seed=1, shift=True)
+    engine, fleet = build_simulation(config)
+    engine.fleet = FlakyFleet(fleet, {2: set(range(12))})
+    history = engine.run()
+    assert [m["clustering_round"] for m in history] == [False, True, True, False]
+    assert history[1]["n_participants"] == 0 and history[-1]["n_model_versions"] == 2

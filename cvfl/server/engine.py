@@ -363,6 +363,8 @@ class RoundEngine:
     def _aggregate(self, outcome: RoundOutcome, clustering_round: bool) -> None:
         updates = [r.update for r in outcome.received]
         if not updates:
+            # a Step 5 round that collected nothing is tried again next round
+            self.state.cluster_next_round = clustering_round or self.state.cluster_next_round
             return
         if not clustering_round:
             merged = apply_updates(dict(enumerate(self.state.versions)), updates)
