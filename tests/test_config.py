@@ -85,3 +85,13 @@ def test_clustering_auto_follows_shift_and_algorithm():
     assert not load_config(None, ["clustering.enabled=auto"], shift=True, algorithm="vanilla").clustering_active
     assert load_config(None, ["clustering.enabled=on"]).clustering_active
     assert "radio.resource_blocks" in config_keys()
+
+
+def test_a_config_from_the_wire_takes_local_overrides_before_validation(tmp_path):
+    from cvfl.common.config import dumps_config, loads_config
+
+    remote = load_config(data_dir=str(tmp_path))  # a directory that exists on the server only
+    text = dumps_config(remote).replace(str(tmp_path), "/only/on/the/server")
+    with pytest.raises(ConfigError, match="does not exist"):
+        loads_config(text)
+    assert loads_config(text, ['run.data_dir=""']).run.data_dir == ""

@@ -309,13 +309,17 @@ def validate(config: Config) -> Config:
     return config
 
 
-def loads_config(text: str) -> Config:
-    """Return the config described by a TOML string (e.g. a run's ``config.toml`` sent over the wire)."""
+def loads_config(text: str, overrides: list[str] | None = None) -> Config:
+    """Return the config described by a TOML string (e.g. the run's config a server sends),
+    with ``overrides`` (``KEY=VALUE``) applied before it is validated."""
     try:
         tree = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config is not valid TOML: {exc}") from None
-    return validate(_apply_tree(Config(), tree, "config"))
+    config = _apply_tree(Config(), tree, "config")
+    for item in overrides or []:
+        _set(config, *parse_override(item))
+    return validate(config)
 
 
 def _apply_tree(config: Config, tree: dict, origin: str) -> Config:

@@ -7,6 +7,7 @@ assignment the server and ``cvfl simulate`` derive). Only updates travel.
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -56,9 +57,8 @@ class VehicleProcess:
         reply = self.mec.Join(pb.JoinRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id,
                                              v2v_address=address), wait_for_ready=True, timeout=self.join_timeout_s)
         self.vehicle_id = head.vehicle_id = reply.vehicle_id  # the server assigns it when we asked with −1
-        config = loads_config(reply.config_toml)
-        if self.data_dir:
-            config.run.data_dir = self.data_dir
+        # Where the data set lies is this host's business, not the server's: its own --data-dir or the default lookup.
+        config = loads_config(reply.config_toml, [f"run.data_dir={json.dumps(self.data_dir or '')}"])
         torch.set_num_threads(config.training.threads)
         task = load_task(config)
         data = make_population(config, task).vehicles[self.vehicle_id]

@@ -1,0 +1,54 @@
+# cvfl: one image for the MEC server (cvfl-server) and the vehicles (cvfl-vehicle).
+#
+#   docker build -f docker/Dockerfile -t cvfl .          (from the repository root)
+#   docker run --rm cvfl cvfl-server --help
+#
+# Layers from the least to the most often changed: the CPU build of PyTorch, then
+# cvfl's dependencies (read from pyproject.toml alone), then cvfl's sources; editing
+# the code rebuilds only the last layer. No data set is baked in: mount one
+# read-only at /data (compose.yaml does) and pass --data-dir /data.
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+
+# PyTorch first, from its CPU-only index: the default index would resolve the CUDA
+# build (gigabytes). 2.13.0 is the version the project is tested with; the
+# constraint file keeps any later install from moving it.
+RUN pip install --index-url https://download.pytorch.org/whl/cpu "torch==2.13.0" \
+    && echo "torch==2.13.0" > /etc/pip-constraints.txt
+ENV PIP_CONSTRAINT=/etc/pip-constraints.txt
+
+WORKDIR /src
+# Dependencies from pyproject.toml only, so this layer survives source edits.
+COPY pyproject.toml ./
+RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" \
+        > /tmp/requirements.txt \
+    && pip install -r /tmp/requirements.txt \
+    && rm /tmp/requirements.txt
+
+COPY README.md ./
+COPY cvfl/ cvfl/
+RUN pip install --no-deps . \
+    && useradd --create-home --uid 10001 --user-group cvfl \
+    && mkdir -p /runs /data \
+    && chown cvfl:cvfl /runs
+
+# Runs write under /runs: a named volume mounted there starts with this owner.
+WORKDIR /runs
+USER cvfl
+
+# 50051: the MEC server's gRPC port; 50052: a vehicle's V2V service (compose.yaml).
+EXPOSE 50051 50052
+
+# A TCP connect to CVFL_HEALTH_PORT on this container (the server's gRPC port by
+# default; compose sets a vehicle's V2V port); with CVFL_HEALTH_PORT empty, only a
+# check that the main process is alive (a vehicle on --v2v-listen port 0).
+ENV CVFL_HEALTH_PORT=50051
+HEALTHCHECK --interval=5s --timeout=3s --start-period=60s --retries=3 \
+    CMD ["python", "-c", "import os, socket; p = os.environ.get('CVFL_HEALTH_PORT', ''); socket.create_connection(('127.0.0.1', int(p)), 2).close() if p else os.kill(1, 0)"]
+
+# One image, two entry points: compose.yaml runs `cvfl-server ...` or `cvfl-vehicle ...`.
+CMD ["cvfl-server", "--help"]
