@@ -22,7 +22,7 @@ experiment_app = typer.Typer(help="Reproduce the paper's tables and figures.", n
 console = Console(stderr=True)
 out_console = Console()
 
-EXPERIMENTS_DIR_HELP = "Directory of experiment TOML files [default: $CVFL_EXPERIMENTS_DIR or the repository's experiments/]."
+EXPERIMENTS_DIR_HELP = "Directory of experiment TOML files (default: $CVFL_EXPERIMENTS_DIR, else the repository's experiments/)."
 
 
 @experiment_app.command("list")
@@ -65,7 +65,14 @@ def run(
     experiments_dir: Optional[Path] = typer.Option(None, help=EXPERIMENTS_DIR_HELP),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
-    """Run experiments × variants × algorithms × seeds; finished runs are skipped (resumable)."""
+    """Run experiments × variants × algorithms × seeds, in parallel, resumably.
+
+    A run whose summary.json exists for the same configuration is skipped; a
+    half-written run, or one finished with another configuration, is redone.
+    Configurations whose data set is missing (MNIST) are skipped with a note.
+    A failed run is reported with its config and the others go on; the exit
+    status is then non-zero.
+    """
     from cvfl.experiments import expand, log_invocation, resolve_experiments, run_experiments, write_manifests
 
     experiments = resolve_experiments(names, experiments_dir)

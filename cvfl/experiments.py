@@ -51,6 +51,7 @@ import json
 import multiprocessing
 import os
 import re
+import resource
 import shutil
 import sys
 import time
@@ -331,6 +332,8 @@ def load_experiment(path: str | Path) -> Experiment:
     elif bench:
         raise ConfigError(f"{where}: [bench] belongs to kind = \"matching-bench\" experiments only")
     base = _flatten(_table(tree, "config", where), f"{where} [config]")
+    if kind == "matching-bench" and (base or tree.get("matrix") or tree.get("config_by_algorithm")):
+        raise ConfigError(f"{where}: a matching-bench experiment is set by [bench], not by config keys or a matrix")
     experiment = Experiment(
         name=name,
         path=path,
@@ -344,6 +347,8 @@ def load_experiment(path: str | Path) -> Experiment:
         bench=bench,
         report=_table(tree, "report", where),
     )
+    if kind == "matching-bench" and any(v.config or v.config_by_algorithm for v in experiment.variants):
+        raise ConfigError(f"{where}: the variants of a matching-bench experiment take no config keys")
     if kind == "simulate":
         for variant in experiment.variants:  # fail on a bad key before any run starts
             for algorithm in variant.algorithms:
@@ -673,6 +678,7 @@ class RunnerReport:
     already_done: list[RunSpec] = field(default_factory=list)
     stale: list[RunSpec] = field(default_factory=list)
     wall_seconds: float = 0.0
+    cpu_seconds: float = 0.0  # this process and its worker processes, user + system
 
     @property
     def failed(self) -> list[RunOutcome]:
@@ -704,6 +710,7 @@ def run_experiments(
     if jobs < 1:
         raise ConfigError(f"--jobs must be ≥ 1, got {jobs}")
     started = time.perf_counter()
+    cpu_started = _cpu_seconds()
     report = RunnerReport()
     todo = []
     for run in runs:
@@ -731,7 +738,14 @@ def run_experiments(
     else:
         _run_pool(todo, jobs, finish)
     report.wall_seconds = time.perf_counter() - started
+    report.cpu_seconds = _cpu_seconds() - cpu_started
     return report
+
+
+def _cpu_seconds() -> float:
+    """Return the CPU time (user + system) of this process and its finished children."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
 def _init_torch_threads() -> None:
@@ -779,6 +793,7 @@ def log_invocation(out: str | Path, command: str, report: RunnerReport, experime
         "seeds": list(seeds),
         "jobs": jobs,
         "wall_seconds": round(report.wall_seconds, 1),
+        "cpu_seconds": round(report.cpu_seconds, 1),
         "ran": len(report.ran),
         "already_done": len(report.already_done),
         "stale_redone": len(report.stale),

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 import re
+import textwrap
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +36,7 @@ from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.ticker import NullFormatter, ScalarFormatter
 
 from cvfl.common.config import Config, load_config
 from cvfl.common.errors import ConfigError
@@ -189,7 +191,19 @@ def _training_rounds(metrics: list[dict]) -> list[dict]:
 
 
 def run_metric(run: Run, metric: str) -> float:
-    """Return one run's value of ``metric`` (see :data:`RUN_METRICS`), accuracies in %."""
+    """Return one run's value of ``metric``, accuracies in %.
+
+    ``metric`` is a name of :data:`RUN_METRICS`, or ``CURVE@ROUND`` for a
+    per-round value of :data:`CURVE_METRICS` at one round (``test_accuracy@24``).
+    """
+    if "@" in metric:
+        name, _, at = metric.partition("@")
+        if name not in CURVE_METRICS:
+            raise KeyError(f"unknown per-round metric {name!r}; known: {', '.join(CURVE_METRICS)}")
+        row = next((m for m in run.metrics if m["round"] == int(at)), None)
+        if row is None:
+            raise KeyError(f"no round {at} in a {len(run.metrics)}-round run")
+        return row[name] * CURVE_METRICS[name][1]
     last = run.metrics[-1] if run.metrics else {}
     if metric == "final_test_accuracy":
         return 100.0 * last["test_accuracy"]
@@ -332,7 +346,8 @@ def plot_curves(data: ExperimentData) -> Figure:
     panels = _panels(data)
     if not panels:
         raise ValueError(f"{data.name}: no finished runs to plot")
-    figure = Figure(figsize=(4.4 * len(panels), 3.1 * len(curves) + 0.9), layout="constrained")
+    width = max(7.0, 4.4 * len(panels))
+    figure = Figure(figsize=(width, 3.1 * len(curves) + 1.6), layout="constrained")
     axes = figure.subplots(len(curves), len(panels), squeeze=False, sharex="col")
     shades = ["tab:blue", "tab:green", "tab:purple", "tab:red", "tab:cyan"]
     for column, (title, variants) in enumerate(panels):
@@ -359,11 +374,26 @@ def plot_curves(data: ExperimentData) -> Figure:
             ax.grid(alpha=0.3)
             if row == 0:
                 ax.set_title(title)
-                ax.legend(fontsize="small", loc="best")
             if row == len(curves) - 1:
                 ax.set_xlabel(ROUND_LABEL)
-    figure.suptitle(f"{data.manifest['reproduces']}: {data.manifest['title']}  (mean ± std over seeds)")
+    _figure_legend(figure, [ax for row in axes for ax in row])
+    _suptitle(figure, f"{data.manifest['reproduces']}: {data.manifest['title']}  (mean ± std over seeds)", width)
     return figure
+
+
+def _figure_legend(figure: Figure, axes: Sequence, loc: str = "outside lower center") -> None:
+    """Add one legend for the whole figure, each label once (panels repeat the methods)."""
+    entries: dict[str, Any] = {}
+    for ax in axes:
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            entries.setdefault(label, handle)
+    columns = 1 if "right" in loc else min(3, len(entries))
+    figure.legend(list(entries.values()), list(entries), loc=loc, ncols=columns, fontsize="small")
+
+
+def _suptitle(figure: Figure, text: str, width_in: float) -> None:
+    """Set the figure's title, wrapped to the figure's width."""
+    figure.suptitle(textwrap.fill(text, width=max(40, int(width_in * 12))))
 
 
 def _grid_groups(data: ExperimentData) -> tuple[dict[str, list[dict]], list[dict]]:
@@ -445,9 +475,9 @@ def plot_grid(data: ExperimentData) -> Figure:
         ax.set_title(RUN_METRICS[metric][0])
         ax.grid(alpha=0.3)
         ax.set_xticks(sorted({_config_value(data, v, rows_key) for vs in groups.values() for v in vs}) or ax.get_xticks())
-    handles, labels = axes[0].get_legend_handles_labels()
-    figure.legend(handles, labels, loc="outside right center", fontsize="small")
-    figure.suptitle(f"{data.manifest['reproduces']}: {data.manifest['title']}  (mean ± std over seeds)")
+    _figure_legend(figure, axes[:1], loc="outside right center")
+    _suptitle(figure, f"{data.manifest['reproduces']}: {data.manifest['title']}  (mean ± std over seeds)",
+              5.2 * len(metrics) + 2.6)
     return figure
 
 
@@ -485,20 +515,24 @@ def plot_matching(data: ExperimentData) -> Figure:
                 if not series:
                     continue
                 x = np.array(sorted(series))
-                mean = np.array([np.mean(series[n]) for n in x])
-                std = np.array([np.std(series[n], ddof=1) if len(series[n]) > 1 else 0.0 for n in x])
-                ax.errorbar(x, mean, yerr=std, color=colors[f % len(colors)], linestyle=style, marker="o", markersize=3,
-                            capsize=2, label=f"{solver} · {family}" + (f" · {variant['label']}" if len(variants) > 1 else ""))
+                # median and min–max over seeds: a ± std bar would cross zero on a log axis
+                median = np.array([np.median(series[n]) for n in x])
+                spread = np.array([[median[i] - min(series[n]), max(series[n]) - median[i]] for i, n in enumerate(x)]).T
+                ax.errorbar(x, median, yerr=spread, color=colors[f % len(colors)], linestyle=style, marker="o",
+                            markersize=3, capsize=2,
+                            label=f"{solver} · {family}" + (f" · {variant['label']}" if len(variants) > 1 else ""))
     paper_x, paper_s = data.report.get("paper_vehicles"), data.report.get("paper_seconds")
     if paper_x and paper_s:
         ax.plot(paper_x, np.asarray(paper_s) * 1e3, "ks", mfc="none", markersize=7, label="paper (ILP, Table IV)")
     ax.set_xscale("log")
     ax.set_yscale("log")
+    ax.xaxis.set_major_formatter(ScalarFormatter())
+    ax.xaxis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("vehicles (count)")
     ax.set_ylabel("matching time (ms)")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize="small")
-    ax.set_title(f"{data.manifest['reproduces']}: {data.manifest['title']}\n(mean ± std over seeds)")
+    ax.set_title(f"{data.manifest['reproduces']}: {data.manifest['title']}\n(median over seeds, bars min–max)")
     return figure
 
 
@@ -507,7 +541,7 @@ FIGURES = {"curves": plot_curves, "grid": plot_grid, "matching": plot_matching}
 
 def make_figure(data: ExperimentData) -> Figure:
     """Return the figure of ``data`` according to its ``[report] figure`` kind."""
-    kind = data.report.get("figure", "matching" if data.manifest["kind"] == "matching-bench" else "curves")
+    kind = _figure_kind(data)
     if kind not in FIGURES:
         raise ConfigError(f"{data.name}: [report] figure = {kind!r} is not one of: {', '.join(FIGURES)}")
     return FIGURES[kind](data)
@@ -674,6 +708,85 @@ def matching_table(data: ExperimentData) -> str:
     return "\n\n".join(out)
 
 
+def _curves_summary(data: ExperimentData) -> list[list[str]]:
+    rows = []
+    keyed = ("final_local_accuracy", "final_test_accuracy")
+    for title, variant, baseline in _gap_pairs(data):
+        cell, metric, value = _published_cell(variant.get("paper", {}).get("cvfl", {}), keyed)
+        label = title if variant["label"] == title else f"{title} · {variant['label']}"
+        if metric is not None:
+            ours = _ours(data, variant["name"], "cvfl", metric)
+            mean = _published_mean(value)
+            short = "local" if metric == "final_local_accuracy" else "test"
+            rows.append([data.manifest["reproduces"], f"{label}: CVFL accuracy (%)", cell, f"{_fmt(ours[0], ours[1])} ({short})",
+                         "" if mean is None else f"{ours[0] - mean:+.1f}"])
+        paper_gap = [
+            _published_mean(variant.get("paper", {}).get("cvfl", {}).get(m)) is not None
+            and _published_mean(baseline.get("paper", {}).get("vanilla", {}).get(m)) is not None for m in keyed]
+        gap = _gap(data, variant["name"], baseline["name"], "final_test_accuracy")
+        published = "—"
+        for m, ok in zip(keyed, paper_gap):
+            if ok:
+                published = f"{_published_mean(variant['paper']['cvfl'][m]) - _published_mean(baseline['paper']['vanilla'][m]):+.1f}"
+        rows.append([data.manifest["reproduces"], f"{label}: CVFL − vanilla FL (points)", published,
+                     _fmt(gap[0], gap[1], 1, sign=True) + " (test)", ""])
+    return rows
+
+
+def _grid_summary(data: ExperimentData) -> list[list[str]]:
+    rows = []
+    groups, _ = _grid_groups(data)
+    report = data.report
+    for metric in report.get("metrics", [])[:1]:
+        paper = report.get("paper", {}).get(metric)
+        if not paper:
+            continue
+        column = paper["columns"][0]
+        for i, r in enumerate(paper["rows"]):
+            ours = []
+            for label, variants in groups.items():
+                match = [v for v in variants if _config_value(data, v, report["rows"]) == r
+                         and _config_value(data, v, report["columns"]) == column]
+                value = _ours(data, match[0]["name"], match[0]["algorithms"][0], metric) if match else None
+                if value is not None:
+                    ours.append(f"{_fmt(value[0], value[1])} ({label})")
+            rows.append([data.manifest["reproduces"], f"{RUN_METRICS[metric][0]}, {r} RBs, {_column_text(data, column)}",
+                         f"{paper['mean'][i][0]:g}", "; ".join(ours), ""])
+    return rows
+
+
+def _matching_summary(data: ExperimentData) -> list[list[str]]:
+    paper = dict(zip(data.report.get("paper_vehicles", []), data.report.get("paper_seconds", [])))
+    if not paper or not data.ran():
+        return []
+    n = max(paper)
+    variant = data.ran()[0]["name"]
+    ours = []
+    for family in _bench_families(data, variant)[:1]:
+        for column, solver in (("ilp_ms", "CBC"), ("exact_ms", "exact")):
+            values = _bench_series(data, variant, family, column).get(n)
+            if values:
+                ours.append(f"{solver} {_fmt(*_mean_std(values), digits=3 if column == 'exact_ms' else 1)} ({family})")
+    return [[data.manifest["reproduces"], f"matching time at {n} vehicles (ms)", f"{paper[n] * 1e3:g}", "; ".join(ours), ""]]
+
+
+SUMMARIES = {"curves": _curves_summary, "grid": _grid_summary, "matching": _matching_summary}
+
+
+def summary_table(experiments: Sequence[ExperimentData]) -> str:
+    """Return the headline table: for each experiment, the paper's key numbers against ours."""
+    rows = []
+    for data in experiments:
+        rows += SUMMARIES[_figure_kind(data)](data)
+    if not rows:
+        return ""
+    return _markdown(["result", "what", "paper", "ours (mean ± std over seeds)", "ours − paper"], rows)
+
+
+def _figure_kind(data: ExperimentData) -> str:
+    return data.report.get("figure", "matching" if data.manifest["kind"] == "matching-bench" else "curves")
+
+
 TABLES = {"curves": lambda d: "\n\n".join(t for t in (curves_table(d), gap_table(d)) if t),
           "grid": grid_tables, "matching": matching_table}
 
@@ -708,12 +821,18 @@ def _runs_section(log: list[dict], experiments: list[ExperimentData]) -> str:
     text = [f"{n_runs} finished runs over seeds {', '.join(map(str, seeds)) or '—'}."]
     if log:
         total = sum(line["wall_seconds"] for line in log)
-        text.append(f"`cvfl experiment run` was invoked {len(log)} time(s) on these outputs; wall time "
-                    f"{total / 60:.1f} min in all, on a {log[-1].get('cpu_count', '?')}-core machine:")
+        working = [line for line in log if line["ran"] or line["failed"]]
+        idle = len(log) - len(working)
+        text.append(f"Wall time of `cvfl experiment run` on these outputs: {total / 60:.1f} min in all, on a "
+                    f"{log[-1].get('cpu_count', '?')}-core machine, over these invocations:")
         text.append(_markdown(
-            ["finished", "command", "wall time (min)", "ran", "already done", "failed"],
-            [[line["finished"], f"`{line['command']}`", f"{line['wall_seconds'] / 60:.1f}", str(line["ran"]),
-              str(line["already_done"]), str(line["failed"])] for line in log]))
+            ["finished", "command", "wall time (min)", "CPU time (min)", "ran", "already done", "failed"],
+            [[line["finished"], f"`{line['command']}`", f"{line['wall_seconds'] / 60:.1f}",
+              f"{line['cpu_seconds'] / 60:.1f}" if "cpu_seconds" in line else "—", str(line["ran"]),
+              str(line["already_done"]), str(line["failed"])] for line in working]))
+        if idle:
+            text.append(f"({idle} more invocation(s) found every run done and only refreshed the experiments' "
+                        "descriptions.)")
     skipped = sorted({v["skipped"] for d in experiments for v in d.manifest["variants"] if v.get("skipped")})
     for reason in skipped:
         names = [f"{d.name}/{v['name']}" for d in experiments for v in d.manifest["variants"] if v.get("skipped") == reason]
@@ -767,10 +886,12 @@ def render_page(experiments: list[ExperimentData], figures: dict[str, str], comm
     """Return the markdown results page for ``experiments`` with their figures (name → relative path)."""
     parts = ["# Results: the paper's Section V reproduced with cvfl", PAGE_INTRO,
              f"Regenerate this page (figures included):\n\n```sh\n{command}\n```",
+             "## Summary", "The paper's headline numbers against ours; details, figures and the reasons for "
+             "each deviation in the sections below.", summary_table(experiments),
              "## Runs", _runs_section(log, experiments)]
     for data in experiments:
         m = data.manifest
-        kind = data.report.get("figure", "matching" if m["kind"] == "matching-bench" else "curves")
+        kind = _figure_kind(data)
         parts.append(f"## {m['reproduces']}: {m['title']}")
         parts.append(f"Experiment `{m['name']}` (`{Path(m['source']).name}`). {m['description']}".strip())
         parts.append(setup_line(data))

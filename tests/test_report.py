@@ -64,7 +64,7 @@ CURVES_TOML = """
     name = "figx"
     reproduces = "Fig. X"
     title = "parking lot"
-    notes = "CVFL reaches {{ours:mlp:cvfl:final_test_accuracy}} %, {{gap:mlp:final_test_accuracy}} points over vanilla; {{ours:nope:cvfl:final_test_accuracy}}; {{ours:mlp:cvfl:colour}}."
+    notes = "CVFL reaches {{ours:mlp:cvfl:final_test_accuracy}} %, {{gap:mlp:final_test_accuracy}} points over vanilla, {{mean:mlp:cvfl:test_accuracy@2}} at round 2; {{ours:nope:cvfl:final_test_accuracy}}; {{ours:mlp:cvfl:colour}}."
     [config]
     run.scenario = "parking-lot"
     [[variant]]
@@ -96,7 +96,8 @@ def curves(tmp_path):
 
 
 def _legend_texts(figure):
-    return [t.get_text() for ax in figure.axes if ax.get_legend() for t in ax.get_legend().get_texts()]
+    legends = [ax.get_legend() for ax in figure.axes if ax.get_legend()] + list(figure.legends)
+    return [t.get_text() for legend in legends for t in legend.get_texts()]
 
 
 def test_curves_figure_is_titled_labelled_with_units_and_shows_both_methods_with_bands(curves):
@@ -129,7 +130,8 @@ def test_curves_tables_give_the_paper_and_ours_as_mean_and_std_over_seeds(curves
 
 def test_note_placeholders_are_filled_from_the_runs(curves):
     text = fill_placeholders(curves.manifest["notes"], curves)
-    assert text.startswith("CVFL reaches 72.00 ± 2.00 %, +5.0 ± 0.0 points over vanilla; n/a; **[bad placeholder")
+    assert text.startswith("CVFL reaches 72.00 ± 2.00 %, +5.0 ± 0.0 points over vanilla, 50.00 at round 2; n/a; "
+                           "**[bad placeholder {{ours:mlp:cvfl:colour}}")
 
 
 def test_shift_runs_mark_step_5_and_exclude_its_round_from_participants(tmp_path):
@@ -210,7 +212,7 @@ def test_grid_figure_and_tables_put_ours_next_to_the_paper(grid):
     assert heads_ax.get_ylabel() == "cluster-heads per round (vehicles)"
     assert participants_ax.get_ylabel() == "participants per round (vehicles)"
     assert "Tables II and III" in figure.get_suptitle()
-    legend = [t.get_text() for t in figure.legends[0].get_texts()]
+    legend = _legend_texts(figure)
     assert "ours, exclusive RBs · 160 kbit" in legend and "paper · 320 kbit" in legend
     assert any("no deadline: 29.0 ± 0.0" in t.get_text() for t in heads_ax.texts)
     tables = grid_tables(grid)
@@ -272,7 +274,7 @@ def test_build_report_writes_every_figure_and_a_page_with_the_regenerating_comma
     assert all(p.stat().st_size > 10_000 for p in result.figures)
     page = result.page.read_text()
     assert "cvfl experiment run all --seeds 3 --jobs 2 --out runs/paper && cvfl report" in page
-    assert "wall time 10.0 min" in page
+    assert "10.0 min in all" in page
     assert "![Fig. X: parking lot](figures/figx.png)" in page
     assert "**Not run on this machine**" in page and "MNIST not found" in page
     assert "CVFL reaches 72.00 ± 2.00 %" in page
