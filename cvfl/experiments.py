@@ -53,7 +53,6 @@ import os
 import re
 import resource
 import shutil
-import sys
 import time
 import traceback
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -63,14 +62,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - exercised on Python 3.10 only
-    import tomli as tomllib
-
 import tomli_w
 
-from cvfl.common.config import ALGORITHMS, Config, load_config
+from cvfl.common.config import ALGORITHMS, Config, load_config, read_toml
 from cvfl.common.errors import ConfigError, DataError
 
 __all__ = [
@@ -304,12 +298,7 @@ def load_experiment(path: str | Path) -> Experiment:
     """
     path = Path(path)
     where = str(path)
-    if not path.is_file():
-        raise ConfigError(f"experiment file {where!r} does not exist")
-    try:
-        tree = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"experiment file {where!r} is not valid TOML: {exc}") from None
+    tree = read_toml(path, "experiment file")
     _check_keys(tree, _TOP_LEVEL_KEYS, where)
     header = _table(tree, "experiment", where)
     _check_keys(header, _EXPERIMENT_KEYS, f"{where} [experiment]")

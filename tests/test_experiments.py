@@ -6,14 +6,10 @@ import sys
 import textwrap
 from pathlib import Path
 
-import numpy as np
 import pytest
-import torch
-from torch import nn
 
 from cvfl.common.datasets import DEBIAN_FASHION_MNIST_DIR
 from cvfl.common.errors import ConfigError
-from cvfl.common.task import accuracy, sgd_train
 from cvfl.experiments import (
     default_experiments_dir,
     expand,
@@ -33,53 +29,9 @@ needs_fmnist = pytest.mark.skipif(
 )
 
 
-# --------------------------------------------------------------------------- #
-# A tiny task so that the runner's tests need no data set and take a second
-# --------------------------------------------------------------------------- #
-
-
-class Blobs:
-    """Ten Gaussian blobs in 8 dimensions: a model learns them in a round or two."""
-
-    name = "blobs"
-    num_classes = 10
-
-    def __init__(self):
-        rng = np.random.default_rng(0)
-        centres = rng.normal(scale=3.0, size=(10, 8))
-        self.train_labels = np.repeat(np.arange(10), 300)
-        self.test_labels = np.repeat(np.arange(10), 100)
-        self._x = {
-            "train": torch.tensor(centres[self.train_labels] + rng.normal(size=(3000, 8)), dtype=torch.float32),
-            "test": torch.tensor(centres[self.test_labels] + rng.normal(size=(1000, 8)), dtype=torch.float32),
-        }
-
-    def build_model(self):
-        return nn.Sequential(nn.Linear(8, 16), nn.ReLU(), nn.Linear(16, 10))
-
-    def features(self, split, indices):
-        return self._x[split][torch.as_tensor(np.asarray(indices, dtype=np.int64))]
-
-    train = staticmethod(sgd_train)
-    evaluate = staticmethod(accuracy)
-
-
-class BrokenBlobs(Blobs):
-    def train(self, *args, **kwargs):
-        raise RuntimeError("the vehicle's CPU caught fire")
-
-
-def make_blobs(config):
-    return Blobs()
-
-
-def make_broken_blobs(config):
-    return BrokenBlobs()
-
-
 BLOBS_CONFIG = """
 [config]
-run.task = "tests.test_experiments:make_blobs"
+run.task = "tests.blobs:make_blobs"
 run.vehicles = 6
 run.rounds = 2
 data = { num_shards = 60, max_shards = 5 }
@@ -277,7 +229,7 @@ def test_a_failing_run_is_reported_with_its_config_and_the_others_finish(tmp_pat
     extra = """
         [[variant]]
         name = "broken"
-        config.run.task = "tests.test_experiments:make_broken_blobs"
+        config.run.task = "tests.blobs:make_broken_blobs"
     """
     experiment = load_experiment(blobs_experiment(tmp_path, extra))
     runs = expand([experiment], seeds=[1], out=tmp_path / "out").runs
@@ -299,7 +251,7 @@ def test_cli_runs_in_parallel_exits_non_zero_on_a_failure_and_resumes(tmp_path):
     extra = """
         [[variant]]
         name = "broken"
-        config.run.task = "tests.test_experiments:make_broken_blobs"
+        config.run.task = "tests.blobs:make_broken_blobs"
     """
     path = blobs_experiment(tmp_path, extra)
     out = tmp_path / "out"

@@ -331,6 +331,17 @@ def _apply_tree(config: Config, tree: dict, origin: str) -> Config:
     return config
 
 
+def read_toml(path: str | Path, what: str) -> dict:
+    """Return the TOML file at ``path`` as a dict; ConfigError naming ``what`` if missing or invalid."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{what} {str(path)!r} does not exist")
+    try:
+        return tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{what} {str(path)!r} is not valid TOML: {exc}") from None
+
+
 def load_config(
     path: str | Path | None = None,
     overrides: list[str] | None = None,
@@ -342,14 +353,7 @@ def load_config(
     """
     config = Config()
     if path is not None:
-        path = Path(path)
-        if not path.is_file():
-            raise ConfigError(f"config file {str(path)!r} does not exist")
-        try:
-            tree = tomllib.loads(path.read_text())
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise ConfigError(f"config file {str(path)!r} is not valid TOML: {exc}") from None
-        _apply_tree(config, tree, str(path))
+        _apply_tree(config, read_toml(path, "config file"), str(path))
     for key, value in options.items():
         if value is not None:
             _set(config, f"run.{key}", value)
