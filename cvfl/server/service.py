@@ -139,6 +139,9 @@ class RemoteFleet:
                     return
                 yield instruction
                 if instruction.kind == pb.Instruction.SHUTDOWN:
+                    # Hold the stream until the vehicle closes it: that is its acknowledgement,
+                    # so the server does not stop while SHUTDOWN is still on a slow link.
+                    link.instructions.get()
                     return
         finally:
             with self._cond:
@@ -314,10 +317,13 @@ class RemoteFleet:
         )
 
     def shutdown(self) -> None:
-        """Tell every connected vehicle to stop."""
+        """Tell every connected vehicle to stop; return once all closed their stream (or the grace passed)."""
         with self._cond:
             for link in self.links.values():
                 link.instructions.put(pb.Instruction(kind=pb.Instruction.SHUTDOWN, round=self.round))
+            self._cond.wait_for(lambda: not self._connected(), timeout=self.grace_s)
+            for link in self.links.values():
+                link.instructions.put(None)  # release any stream still held
 
 
 def peer_host(peer: str) -> str:
