@@ -161,34 +161,58 @@ def head():
     server.stop(None)
 
 
-def test_head_accepts_only_its_members_on_time(head):
+HEAD_PLAN = pb.Plan(role="head", model_version=0, members=[
+    pb.MemberSlot(vehicle_id=1, arrival_s=1.0, deadline_s=2.0, num_samples=200),
+    pb.MemberSlot(vehicle_id=2, arrival_s=3.0, deadline_s=2.0, num_samples=300),  # its link breaks first
+])
+
+
+def _submit(stub, header, delta):
+    return stub.Submit(update_chunks(header, delta), timeout=5)
+
+
+BAD_SUBMISSIONS = {
+    "undecodable bytes": (lambda s, ch: ch.stream_unary("/cvfl.v1.V2V/Submit")(iter([b"\xff"]), timeout=5),
+                          C.INVALID_ARGUMENT, "not a valid cvfl.v1.UpdateChunk"),
+    "a vehicle not in the cluster": (lambda s, ch: _submit(s, _header(7, round_index=5), _delta(1)),
+                                     C.PERMISSION_DENIED, "not in the cluster of head 0"),
+    "stale round": (lambda s, ch: _submit(s, _header(1, round_index=4), _delta(1)), C.FAILED_PRECONDITION, "stale round 4"),
+    "false sample count": (lambda s, ch: _submit(s, _header(1, round_index=5, num_samples=5), _delta(1)),
+                           C.INVALID_ARGUMENT, "reported 200 samples"),
+    "other protocol version": (lambda s, ch: _submit(s, _header(1, round_index=5, protocol=3), _delta(1)),
+                               C.FAILED_PRECONDITION, "protocol v3"),
+    "wrong shape": (lambda s, ch: _submit(s, _header(1, round_index=5), _delta(1, P - 1)), C.INVALID_ARGUMENT, "does not match"),
+    "NaN": (lambda s, ch: _submit(s, _header(1, round_index=5), _nan_delta()), C.INVALID_ARGUMENT, "NaN or Inf"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_SUBMISSIONS))
+def test_a_bad_submission_to_a_head_is_refused_and_changes_nothing(head, case):
     service, stub, channel = head
-    bad = grpc.StatusCode
-    plan = pb.Plan(role="head", model_version=0, members=[
-        pb.MemberSlot(vehicle_id=1, arrival_s=1.0, deadline_s=2.0, num_samples=200),
-        pb.MemberSlot(vehicle_id=2, arrival_s=3.0, deadline_s=2.0, num_samples=300),  # its link breaks first
-    ])
-
-    def submit(header, delta):
-        return stub.Submit(update_chunks(header, delta), timeout=5)
-
-    service.begin(5, None)
-    _expect(lambda: submit(_header(1, round_index=5), _delta(1)), bad.FAILED_PRECONDITION, "is not a cluster-head in round 5")
-    service.begin(5, plan)
-    _expect(lambda: channel.stream_unary("/cvfl.v1.V2V/Submit")(iter([b"\xff"]), timeout=5), bad.INVALID_ARGUMENT,
-            "not a valid cvfl.v1.UpdateChunk")
-    _expect(lambda: submit(_header(7, round_index=5), _delta(1)), bad.PERMISSION_DENIED, "not in the cluster of head 0")
-    _expect(lambda: submit(_header(1, round_index=4), _delta(1)), bad.FAILED_PRECONDITION, "stale round 4")
-    _expect(lambda: submit(_header(1, round_index=5, num_samples=5), _delta(1)), bad.INVALID_ARGUMENT, "reported 200 samples")
-    _expect(lambda: submit(_header(1, round_index=5, protocol=3), _delta(1)), bad.FAILED_PRECONDITION, "protocol v3")
-    _expect(lambda: submit(_header(1, round_index=5), _delta(1, P - 1)), bad.INVALID_ARGUMENT, "does not match")
-    submit(_header(1, round_index=5), _delta(1))
-    _expect(lambda: submit(_header(1, round_index=5), _delta(1)), bad.ALREADY_EXISTS, "already submitted")
-    _expect(lambda: submit(_header(2, round_index=5), _delta(2)), bad.DEADLINE_EXCEEDED, "deadline missed")
-    accepted = service.collect(timeout_s=1.0)  # both resolved: returns at once
+    service.begin(5, HEAD_PLAN)
+    send, code, text = BAD_SUBMISSIONS[case]
+    _expect(lambda: send(stub, channel), code, text)
+    _submit(stub, _header(1, round_index=5), _delta(1))  # the member's good update still goes through
+    _expect(lambda: _submit(stub, _header(2, round_index=5), _delta(2)), C.DEADLINE_EXCEEDED, "deadline missed")
+    accepted = service.collect(timeout_s=1.0)  # both members resolved: returns at once
     assert sorted(accepted) == [1]
     np.testing.assert_array_equal(accepted[1][0].delta, _delta(1))
-    _expect(lambda: submit(_header(1, round_index=5), _delta(1)), bad.ALREADY_EXISTS, "already submitted")
+
+
+def test_a_vehicle_that_is_not_a_head_refuses_updates(head):
+    service, stub, _ = head
+    service.begin(5, None)
+    _expect(lambda: _submit(stub, _header(1, round_index=5), _delta(1)), C.FAILED_PRECONDITION, "is not a cluster-head in round 5")
+
+
+def test_a_duplicate_or_late_submission_to_a_head_is_refused(head):
+    service, stub, _ = head
+    service.begin(5, HEAD_PLAN)
+    _submit(stub, _header(1, round_index=5), _delta(1))
+    _expect(lambda: _submit(stub, _header(1, round_index=5), _delta(3)), C.ALREADY_EXISTS, "already submitted")
+    accepted = service.collect(timeout_s=0.5)  # member 2 never comes: the wait ends
+    np.testing.assert_array_equal(accepted[1][0].delta, _delta(1))  # the first one stands
+    _expect(lambda: _submit(stub, _header(2, round_index=5), _delta(2)), C.FAILED_PRECONDITION, "has closed its cluster")
 
 
 def test_head_waits_for_a_member_that_is_still_coming(head):
