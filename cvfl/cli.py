@@ -123,13 +123,18 @@ def _progress(quiet: bool) -> Progress:
     )
 
 
-def print_summary(summary: dict, out: Path, title: str = "cvfl simulate") -> None:
-    table = Table(title=f"{title} — summary", show_header=True)
-    table.add_column("metric")
+def print_key_values(title: str, values: dict, header: str = "measure", digits: int = 3) -> None:
+    """Print a two-column table of ``values`` (floats with ``digits`` decimals)."""
+    table = Table(title=title, show_header=True)
+    table.add_column(header)
     table.add_column("value", justify="right")
-    for key, value in summary.items():
-        table.add_row(key, f"{value:.4f}" if isinstance(value, float) else str(value))
+    for key, value in values.items():
+        table.add_row(key, f"{value:.{digits}f}" if isinstance(value, float) else str(value))
     out_console.print(table)
+
+
+def print_summary(summary: dict, out: Path, title: str = "cvfl simulate") -> None:
+    print_key_values(f"{title} — summary", summary, header="metric", digits=4)
     out_console.print(f"outputs in {out}/ (config.toml, metrics.jsonl, summary.json)")
 
 
@@ -202,12 +207,7 @@ def bench_simulate(
 
     cfg = load_config(None, set_ or [], rounds=rounds, seed=seed)
     result = run_overhead_bench(cfg)
-    table = Table(title=f"simulation overhead: {rounds} rounds freeway {cfg.run.dataset}-{cfg.run.model}")
-    table.add_column("measure")
-    table.add_column("value", justify="right")
-    for key, value in result.items():
-        table.add_row(key, f"{value:.3f}" if isinstance(value, float) else str(value))
-    out_console.print(table)
+    print_key_values(f"simulation overhead: {rounds} rounds freeway {cfg.run.dataset}-{cfg.run.model}", result)
 
 
 @bench_app.command("launch")
@@ -222,12 +222,7 @@ def bench_launch(
 
     cfg = load_config(None, set_ or [], vehicles=vehicles, rounds=rounds, seed=seed)
     result = run_networked_bench(cfg)
-    table = Table(title=f"networked vs in-process: {vehicles} vehicles, {rounds} rounds")
-    table.add_column("measure")
-    table.add_column("value", justify="right")
-    for key, value in result.items():
-        table.add_row(key, f"{value:.3f}" if isinstance(value, float) else str(value))
-    out_console.print(table)
+    print_key_values(f"networked vs in-process: {vehicles} vehicles, {rounds} rounds", result)
 
 
 def main() -> None:

@@ -23,7 +23,8 @@ from cvfl.common.errors import CvflError
 _STOP_WAIT_S = 5.0
 
 
-def _python(module: str) -> list[str]:
+def program_command(module: str) -> list[str]:
+    """Return the command line that runs ``module``'s ``main()`` with this interpreter."""
     return [sys.executable, "-c", f"from {module} import main; main()"]
 
 
@@ -51,7 +52,7 @@ def launch(
         dump_config(config, config_path)
         try:
             server = subprocess.Popen(
-                [*_python("cvfl.server.cli"), "--listen", "127.0.0.1:0", "--config", str(config_path),
+                [*program_command("cvfl.server.cli"), "--listen", "127.0.0.1:0", "--config", str(config_path),
                  "--out", str(out), "--events", "--log-level", "INFO"],
                 stdout=subprocess.PIPE, stderr=log_file("server.log"), text=True,
             )
@@ -66,7 +67,7 @@ def launch(
                 raise CvflError(f"cvfl-server exited before listening; see {logs / 'server.log'}")
             for k in range(config.run.vehicles):
                 children.append(subprocess.Popen(
-                    [*_python("cvfl.vehicle.cli"), "--server", address, "--vehicle-id", str(k),
+                    [*program_command("cvfl.vehicle.cli"), "--server", address, "--vehicle-id", str(k),
                      "--v2v-listen", "127.0.0.1:0", "--log-level", "INFO", *(extra_vehicle_args or [])],
                     stdout=subprocess.DEVNULL, stderr=log_file(f"vehicle-{k}.log"),
                 ))

@@ -19,7 +19,7 @@ import torch
 from cvfl.common.aggregation import fedavg
 from cvfl.common.channel import RadioParams
 from cvfl.common.config import Config, dump_config
-from cvfl.common.models import get_flat, serialized_size_bits
+from cvfl.common.models import get_flat, serialized_size_bits, set_flat
 from cvfl.common.mobility import FreewayParams
 from cvfl.common.population import Population, make_population
 from cvfl.common.seeding import seed_everything
@@ -117,8 +117,6 @@ class GroupTestEvaluator:
         self._groups = self.population.shift_groups
 
     def __call__(self, versions: Sequence[np.ndarray], preferred: np.ndarray) -> float:
-        from cvfl.common.models import set_flat
-
         scores = []
         for g in range(self.population.num_groups):
             group = preferred[self._groups == g]

@@ -20,6 +20,7 @@ import pytest
 
 from cvfl.common.config import dump_config, load_config
 from cvfl.common.datasets import DEBIAN_FASHION_MNIST_DIR
+from cvfl.launch import program_command
 from cvfl.simulation import run_simulation
 from tests import netns
 
@@ -35,8 +36,6 @@ SERVER_PORT = 50051
 RUN_TIMEOUT_S = 240  # a hung run fails instead of hanging the suite; runs take well under a minute
 
 
-def _python(module: str) -> list[str]:
-    return [sys.executable, "-c", f"from {module} import main; main()"]
 
 
 def run_across_hosts(testbed: netns.Testbed, config, tmp_path, vehicle_ids: str = "auto"):
@@ -47,7 +46,7 @@ def run_across_hosts(testbed: netns.Testbed, config, tmp_path, vehicle_ids: str 
     dump_config(config, tmp_path / "config.toml")
     mec = testbed.address["mec"]
     server = testbed.popen("mec", [
-        *_python("cvfl.server.cli"), "--listen", f"{mec}:{SERVER_PORT}", "--config", str(tmp_path / "config.toml"),
+        *program_command("cvfl.server.cli"), "--listen", f"{mec}:{SERVER_PORT}", "--config", str(tmp_path / "config.toml"),
         "--out", str(tmp_path / "out"), "--events", "--log-level", "INFO",
     ], stdout=subprocess.PIPE, stderr=open(tmp_path / "server.log", "w"), text=True)
     watchdog = threading.Timer(RUN_TIMEOUT_S, server.kill)
@@ -59,7 +58,7 @@ def run_across_hosts(testbed: netns.Testbed, config, tmp_path, vehicle_ids: str 
         vehicles = []
         for k in range(config.run.vehicles):
             vehicles.append(testbed.popen(CARS[k % len(CARS)], [
-                *_python("cvfl.vehicle.cli"), "--server", f"{mec}:{SERVER_PORT}",
+                *program_command("cvfl.vehicle.cli"), "--server", f"{mec}:{SERVER_PORT}",
                 "--vehicle-id", str(k) if vehicle_ids == "explicit" else "auto",
                 # host 0.0.0.0: the server records the address it sees the vehicle call from
                 "--v2v-listen", "0.0.0.0:0", "--log-level", "INFO",

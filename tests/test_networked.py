@@ -11,14 +11,12 @@ import pytest
 
 from cvfl.common.config import dump_config, load_config
 from cvfl.common.datasets import DEBIAN_FASHION_MNIST_DIR
-from cvfl.launch import launch, stop_all
+from cvfl.launch import launch, program_command, stop_all
 from cvfl.simulation import run_simulation
 
 pytestmark = pytest.mark.skipif(not DEBIAN_FASHION_MNIST_DIR.is_dir(), reason="needs dataset-fashion-mnist")
 
 
-def _python(module):
-    return [sys.executable, "-c", f"from {module} import main; main()"]
 
 
 @pytest.fixture(scope="module")
@@ -83,14 +81,14 @@ class Run:
         self.tmp, self.config = tmp_path, config
         dump_config(config, tmp_path / "config.toml")
         self.server = subprocess.Popen(
-            [*_python("cvfl.server.cli"), "--listen", "127.0.0.1:0", "--config", str(tmp_path / "config.toml"),
+            [*program_command("cvfl.server.cli"), "--listen", "127.0.0.1:0", "--config", str(tmp_path / "config.toml"),
              "--out", str(tmp_path / "out"), "--events", "--log-level", "INFO"], stdout=subprocess.PIPE, text=True,
             stderr=open(tmp_path / "server.log", "w"))
         self.address = self.next("listening")["address"]
         self.vehicles = {k: self.start_vehicle(k) for k in range(config.run.vehicles)}
 
     def start_vehicle(self, k):
-        return subprocess.Popen([*_python("cvfl.vehicle.cli"), "--server", self.address, "--vehicle-id", str(k), "--log-level", "INFO"],
+        return subprocess.Popen([*program_command("cvfl.vehicle.cli"), "--server", self.address, "--vehicle-id", str(k), "--log-level", "INFO"],
                                 stderr=open(self.tmp / f"vehicle-{k}-{time.monotonic_ns()}.log", "w"))
 
     def next(self, kind):
