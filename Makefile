@@ -1,7 +1,8 @@
 # The two commands of the README: `make demo` and `make test` (both install first).
+# `make test-fast` leaves out the tests marked slow (processes, networks, builds): for edit-test loops.
 PYTHON ?= python3
 
-.PHONY: demo test install proto
+.PHONY: demo test test-fast install proto
 
 install: .installed
 
@@ -14,3 +15,6 @@ demo: install
 
 test: install
 	$(PYTHON) -m pytest
+
+test-fast: install
+	$(PYTHON) -m pytest -m "not slow"

@@ -10,7 +10,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from cvfl import cli_options as opt
+from cvfl.common import cli_options as opt
 from cvfl.common.config import DATASETS, load_config
 from cvfl.common.errors import CvflError
 

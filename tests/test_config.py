@@ -79,10 +79,10 @@ def test_parse_override_reads_toml_values():
     assert parse_override("a.b=time-slotted") == ("a.b", "time-slotted")
 
 
-def test_clustering_auto_follows_shift_and_algorithm():
+def test_clustering_auto_follows_shift():
+    # whether an algorithm clusters at all is its own business (tests/test_algorithms.py: vanilla never does)
     assert not Config().clustering_active
     assert load_config(shift=True).clustering_active
-    assert not load_config(None, ["clustering.enabled=auto"], shift=True, algorithm="vanilla").clustering_active
     assert load_config(None, ["clustering.enabled=on"]).clustering_active
     assert "radio.resource_blocks" in config_keys()
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import gzip
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,22 +19,7 @@ from cvfl.common.datasets import (
     write_idx,
 )
 from cvfl.common.errors import DataError
-
-
-def write_tiny_dataset(directory: Path, n_train=40, n_test=20, gz=True, seed=0) -> Path:
-    """Write the four IDX files of a small random 28x28 dataset into ``directory``."""
-    rng = np.random.default_rng(seed)
-    directory.mkdir(parents=True, exist_ok=True)
-    suffix = ".gz" if gz else ""
-    arrays = {
-        "train-images-idx3-ubyte": rng.integers(0, 256, (n_train, 28, 28), dtype=np.uint8),
-        "train-labels-idx1-ubyte": (np.arange(n_train) % 10).astype(np.uint8),
-        "t10k-images-idx3-ubyte": rng.integers(0, 256, (n_test, 28, 28), dtype=np.uint8),
-        "t10k-labels-idx1-ubyte": (np.arange(n_test) % 10).astype(np.uint8),
-    }
-    for stem, array in arrays.items():
-        write_idx(directory / f"{stem}{suffix}", array)
-    return directory
+from tests.conftest import write_tiny_dataset
 
 
 @pytest.fixture(autouse=True)

@@ -29,7 +29,7 @@ if sys.version_info >= (3, 11):
 else:
     import tomli as tomllib
 
-from cvfl import cli_options as opt
+from cvfl.common import cli_options as opt
 from cvfl.common.datasets import DEBIAN_FASHION_MNIST_DIR
 
 yaml = pytest.importorskip("yaml", reason="PyYAML parses the compose files (pip install pyyaml)")
@@ -223,6 +223,7 @@ def test_every_command_and_flag_exists_and_the_server_config_resolves(files, tmp
         assert not config.run.shift and str(params["out"]) == "/runs/demo"
 
 
+@pytest.mark.slow  # runs both programs
 def test_the_programs_the_image_runs_are_installed_console_scripts():
     for program in ("cvfl-server", "cvfl-vehicle"):
         assert program in SCRIPTS
@@ -264,6 +265,7 @@ def test_addresses_ports_and_mounts_agree_across_services_and_the_image():
     assert vehicle["depends_on"]["server"]["condition"] == "service_healthy"
 
 
+@pytest.mark.slow  # runs python --help and pip install --help
 def test_every_environment_variable_the_files_set_is_read():
     """Compose's `environment:` and the Dockerfile's ENV: each one is read by cvfl, the HEALTHCHECK, python or pip."""
     healthcheck = " ".join(args for keyword, args in dockerfile() if keyword == "HEALTHCHECK")
@@ -314,6 +316,7 @@ def test_dockerfile_base_torch_then_dependencies_then_sources():
     assert [a for k, a in steps[:dependencies] if k == "COPY"] == ["pyproject.toml ./"]
 
 
+@pytest.mark.slow  # runs the step's python
 def test_dockerfile_dependency_step_installs_exactly_pyproject_dependencies(tmp_path):
     run = next(a for k, a in dockerfile() if k == "RUN" and "requirements" in a)
     code = re.search(r'python -c "(.*?)"\s*>', run)[1]
@@ -335,6 +338,7 @@ def test_dockerfile_runs_as_a_non_root_user_it_creates():
     assert any(k == "RUN" and f"chown {users[-1]}" in a and "/runs" in a for k, a in steps)
 
 
+@pytest.mark.slow  # may run the image's command
 def test_dockerfile_entry_point_is_a_console_script():
     steps = dockerfile()
     (cmd,) = [json.loads(a) for k, a in steps if k == "CMD"]
@@ -355,6 +359,7 @@ def _healthcheck_code() -> str:
     return argv[2]
 
 
+@pytest.mark.slow  # runs the check three times
 def test_dockerfile_healthcheck_connects_to_the_port_or_checks_the_process():
     code = _healthcheck_code()
 
@@ -385,6 +390,7 @@ def _dockerignore_admits(path: str, patterns: list[str]) -> bool:
     return admitted
 
 
+@pytest.mark.slow  # builds a wheel
 def test_build_context_holds_what_the_dockerfile_copies_and_builds_the_package(tmp_path):
     patterns = [line.strip() for line in (ROOT / ".dockerignore").read_text().splitlines()
                 if line.strip() and not line.startswith("#")]
@@ -416,6 +422,7 @@ def test_build_context_holds_what_the_dockerfile_copies_and_builds_the_package(t
 # --- docker compose config (offline, no engine) ----------------------------------------
 
 
+@pytest.mark.slow  # runs docker compose
 @pytest.mark.parametrize("files", [BASE, SHIFT], ids=["demo", "shift"])
 def test_docker_compose_config_accepts_the_files_and_sees_the_same_commands(files):
     cli = compose_cli()

@@ -5,79 +5,23 @@ Nothing here touches the internet: every mirror is 127.0.0.1.
 
 from __future__ import annotations
 
-import functools
-import http.server
 import socket
-import threading
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from cvfl.common.datasets import IDX_FILES, load_dataset, write_idx
+from cvfl.common.datasets import IDX_FILES, load_dataset
 from cvfl.common.download import MANIFESTS, download_dataset, sha256_file
 from cvfl.common.errors import DataError
+from tests.conftest import write_tiny_dataset
 
 GZ_FILES = [f"{stem}.gz" for stem in IDX_FILES]
 
 
-def write_tiny_gz_dataset(directory: Path, n_train=30, n_test=10) -> dict[str, str]:
-    """Write four tiny ``.gz`` IDX files; return their file name → sha256 manifest."""
-    rng = np.random.default_rng(1)
-    directory.mkdir(parents=True, exist_ok=True)
-    arrays = [
-        rng.integers(0, 256, (n_train, 28, 28), dtype=np.uint8),
-        (np.arange(n_train) % 10).astype(np.uint8),
-        rng.integers(0, 256, (n_test, 28, 28), dtype=np.uint8),
-        (np.arange(n_test) % 10).astype(np.uint8),
-    ]
-    for name, array in zip(GZ_FILES, arrays):
-        write_idx(directory / name, array)
+def write_mirror(directory: Path) -> dict[str, str]:
+    """Write four tiny ``.gz`` IDX files into ``directory``; return their file name → sha256 manifest."""
+    write_tiny_dataset(directory, n_train=30, n_test=10, seed=1)
     return {name: sha256_file(directory / name) for name in GZ_FILES}
-
-
-class _Server:
-    """A ThreadingHTTPServer on 127.0.0.1 serving one directory and recording request paths."""
-
-    def __init__(self, root: Path):
-        self.requests: list[str] = []
-        record = self.requests
-
-        class Handler(http.server.SimpleHTTPRequestHandler):
-            def do_GET(self):
-                record.append(self.path)
-                super().do_GET()
-
-            def log_message(self, *args):  # keep test output quiet
-                pass
-
-        self.httpd = http.server.ThreadingHTTPServer(
-            ("127.0.0.1", 0), functools.partial(Handler, directory=str(root))
-        )
-        self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}/"
-        self.thread = threading.Thread(
-            target=self.httpd.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True
-        )
-        self.thread.start()
-
-    def close(self):
-        self.httpd.shutdown()
-        self.httpd.server_close()
-        self.thread.join(timeout=5)
-
-
-@pytest.fixture
-def serve():
-    servers = []
-
-    def start(root: Path) -> _Server:
-        server = _Server(root)
-        servers.append(server)
-        return server
-
-    yield start
-    for server in servers:
-        server.close()
 
 
 @pytest.fixture
@@ -101,9 +45,9 @@ def test_manifests_list_the_canonical_files():
     assert MANIFESTS["mnist"].mirrors[0] == "https://ossci-datasets.s3.amazonaws.com/mnist/"
 
 
-def test_download_success_then_load(tmp_path, serve):
-    manifest = write_tiny_gz_dataset(tmp_path / "mirror")
-    server = serve(tmp_path / "mirror")
+def test_download_success_then_load(tmp_path, http_mirror):
+    manifest = write_mirror(tmp_path / "mirror")
+    server = http_mirror(tmp_path / "mirror")
     seen = []
     target = download_dataset(
         "mnist", cache_dir=tmp_path / "cache", mirrors=[server.url], manifest=manifest,
@@ -119,10 +63,10 @@ def test_download_success_then_load(tmp_path, serve):
     assert ds.train_images.shape == (30, 28, 28) and ds.test_labels.shape == (10,)
 
 
-def test_checksum_mismatch_leaves_nothing_behind(tmp_path, serve):
-    manifest = write_tiny_gz_dataset(tmp_path / "mirror")
+def test_checksum_mismatch_leaves_nothing_behind(tmp_path, http_mirror):
+    manifest = write_mirror(tmp_path / "mirror")
     wrong = dict(manifest, **{GZ_FILES[0]: "0" * 64})
-    server = serve(tmp_path / "mirror")
+    server = http_mirror(tmp_path / "mirror")
     with pytest.raises(DataError) as info:
         download_dataset("mnist", tmp_path / "cache", mirrors=[server.url], manifest=wrong)
     msg = str(info.value)
@@ -131,32 +75,32 @@ def test_checksum_mismatch_leaves_nothing_behind(tmp_path, serve):
     assert _leftovers(tmp_path / "cache" / "mnist") == []
 
 
-def test_corrupt_download_does_not_replace_an_existing_file(tmp_path, serve):
-    manifest = write_tiny_gz_dataset(tmp_path / "mirror")
+def test_corrupt_download_does_not_replace_an_existing_file(tmp_path, http_mirror):
+    manifest = write_mirror(tmp_path / "mirror")
     (tmp_path / "mirror" / GZ_FILES[0]).write_bytes(b"corrupted on the mirror")
     target = tmp_path / "cache" / "fmnist"
     target.mkdir(parents=True)
     (target / GZ_FILES[0]).write_bytes(b"the user's own copy")
-    server = serve(tmp_path / "mirror")
+    server = http_mirror(tmp_path / "mirror")
     with pytest.raises(DataError, match="checksum mismatch"):
         download_dataset("fmnist", tmp_path / "cache", mirrors=[server.url], manifest=manifest)
     assert (target / GZ_FILES[0]).read_bytes() == b"the user's own copy"
     assert _leftovers(target) == [GZ_FILES[0]]
 
 
-def test_first_mirror_404_falls_back_to_second(tmp_path, serve):
-    manifest = write_tiny_gz_dataset(tmp_path / "good")
+def test_first_mirror_404_falls_back_to_second(tmp_path, http_mirror):
+    manifest = write_mirror(tmp_path / "good")
     (tmp_path / "empty").mkdir()
-    empty, good = serve(tmp_path / "empty"), serve(tmp_path / "good")
+    empty, good = http_mirror(tmp_path / "empty"), http_mirror(tmp_path / "good")
     target = download_dataset("mnist", tmp_path / "cache", mirrors=[empty.url, good.url], manifest=manifest)
     assert _leftovers(target) == sorted(GZ_FILES)
     assert sorted(empty.requests) == sorted(f"/{n}" for n in GZ_FILES)
     assert sorted(good.requests) == sorted(f"/{n}" for n in GZ_FILES)
 
 
-def test_present_files_are_not_downloaded_again(tmp_path, serve):
-    manifest = write_tiny_gz_dataset(tmp_path / "mirror")
-    server = serve(tmp_path / "mirror")
+def test_present_files_are_not_downloaded_again(tmp_path, http_mirror):
+    manifest = write_mirror(tmp_path / "mirror")
+    server = http_mirror(tmp_path / "mirror")
     download_dataset("mnist", tmp_path / "cache", mirrors=[server.url], manifest=manifest)
     assert len(server.requests) == 4
     (tmp_path / "cache" / "mnist" / GZ_FILES[2]).unlink()
@@ -165,7 +109,7 @@ def test_present_files_are_not_downloaded_again(tmp_path, serve):
 
 
 def test_unreachable_mirror_gives_clear_error(tmp_path, closed_port_url):
-    manifest = write_tiny_gz_dataset(tmp_path / "mirror")
+    manifest = write_mirror(tmp_path / "mirror")
     with pytest.raises(DataError) as info:
         download_dataset("mnist", tmp_path / "cache", mirrors=[closed_port_url], manifest=manifest, timeout_s=5)
     msg = str(info.value)
@@ -174,9 +118,9 @@ def test_unreachable_mirror_gives_clear_error(tmp_path, closed_port_url):
     assert _leftovers(tmp_path / "cache" / "mnist") == []
 
 
-def test_unreachable_first_mirror_then_good_one(tmp_path, serve, closed_port_url):
-    manifest = write_tiny_gz_dataset(tmp_path / "mirror")
-    server = serve(tmp_path / "mirror")
+def test_unreachable_first_mirror_then_good_one(tmp_path, http_mirror, closed_port_url):
+    manifest = write_mirror(tmp_path / "mirror")
+    server = http_mirror(tmp_path / "mirror")
     target = download_dataset("fmnist", tmp_path / "cache", mirrors=[closed_port_url, server.url], manifest=manifest)
     assert _leftovers(target) == sorted(GZ_FILES)
 

@@ -1,13 +1,10 @@
-"""The round engine against a fleet whose vehicles come and go."""
+"""The round engine against a fleet whose vehicles come and go (on the tiny task of tests/blobs.py)."""
 
 import numpy as np
 import pytest
 
-from cvfl.common.config import load_config
-from cvfl.common.datasets import DEBIAN_FASHION_MNIST_DIR
 from cvfl.simulation import build_simulation
-
-pytestmark = pytest.mark.skipif(not DEBIAN_FASHION_MNIST_DIR.is_dir(), reason="needs dataset-fashion-mnist")
+from tests.conftest import blobs_config
 
 
 class FlakyFleet:
@@ -27,7 +24,7 @@ class FlakyFleet:
 
 @pytest.mark.parametrize("algorithm", ["cvfl", "vanilla"])
 def test_vehicles_without_feedback_are_never_scheduled(algorithm):
-    config = load_config(None, [], rounds=4, vehicles=12, seed=2, algorithm=algorithm)
+    config = blobs_config(rounds=4, seed=2, algorithm=algorithm)
     engine, fleet = build_simulation(config)
     absent = {1: {0, 1, 2, 3}, 2: set(range(12)), 3: {5}, 4: set()}
     engine.fleet = FlakyFleet(fleet, absent)
@@ -42,7 +39,7 @@ def test_vehicles_without_feedback_are_never_scheduled(algorithm):
 
 
 def test_shift_clustering_with_part_of_the_fleet_missing():
-    config = load_config(None, ["clustering.round=2", "clustering.fraction=1.0"], rounds=3, vehicles=12, seed=1, shift=True)
+    config = blobs_config("clustering.round=2", "clustering.fraction=1.0", rounds=3, seed=1, shift=True)
     engine, fleet = build_simulation(config)
     engine.fleet = FlakyFleet(fleet, {2: {0, 1}})
     history = engine.run()
@@ -52,7 +49,7 @@ def test_shift_clustering_with_part_of_the_fleet_missing():
 
 
 def test_a_step5_round_nobody_answered_is_retried_next_round():
-    config = load_config(None, ["clustering.round=2", "clustering.fraction=1.0"], rounds=4, vehicles=12, seed=1, shift=True)
+    config = blobs_config("clustering.round=2", "clustering.fraction=1.0", rounds=4, seed=1, shift=True)
     engine, fleet = build_simulation(config)
     engine.fleet = FlakyFleet(fleet, {2: set(range(12))})
     history = engine.run()

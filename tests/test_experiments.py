@@ -1,40 +1,35 @@
-"""``cvfl experiment``: every experiment file runs; expansion, resumability, failures, listing, bad input."""
+"""``cvfl experiment``: every experiment file runs; expansion, plug-in algorithms, resumability, failures, listing, bad input."""
 
 import json
-import subprocess
-import sys
 import textwrap
 from pathlib import Path
 
 import pytest
 
-from cvfl.common.datasets import DEBIAN_FASHION_MNIST_DIR
 from cvfl.common.errors import ConfigError
 from cvfl.experiments import (
     default_experiments_dir,
     expand,
     find_experiments,
     load_experiment,
+    manifest,
     resolve_experiments,
     run_experiments,
     run_status,
     write_manifests,
 )
 from cvfl.report import build_report
+from tests.conftest import one_line_error, run_cli
 
 EXPERIMENT_FILES = sorted(default_experiments_dir().glob("*.toml"))
 
-needs_fmnist = pytest.mark.skipif(
-    not DEBIAN_FASHION_MNIST_DIR.is_dir(), reason="needs Debian's dataset-fashion-mnist (apt-get install dataset-fashion-mnist)"
-)
-
-
+# the tiny task of tests/blobs.py, dealt as conftest.BLOBS deals it (shards left for local evaluation data)
 BLOBS_CONFIG = """
 [config]
 run.task = "tests.blobs:make_blobs"
 run.vehicles = 6
 run.rounds = 2
-data = { num_shards = 60, max_shards = 5 }
+data = { num_shards = 40, max_shards = 5 }
 """
 
 
@@ -69,7 +64,8 @@ def test_the_repository_has_one_file_per_result_of_section_v():
     assert reproduced == {"Fig. 3", "Fig. 4", "Fig. 5", "Fig. 6", "Tables II and III", "Table IV"}
 
 
-@needs_fmnist
+@pytest.mark.slow
+@pytest.mark.fmnist
 @pytest.mark.parametrize("path", EXPERIMENT_FILES, ids=[p.stem for p in EXPERIMENT_FILES])
 def test_every_experiment_file_parses_and_runs(path, tmp_path):
     experiment = load_experiment(path)
@@ -182,6 +178,8 @@ def test_matching_bench_sizes_are_capped_for_smoke_runs(tmp_path):
         ("[experiment]\nreproduces = 'x'\ntitle = 'x'\nkind = 'matching-bench'\n[bench]\nsizez = [1]\n[[variant]]\nname = 'a'\n",
          "sizez"),
         ("[experiment\nreproduces = 'x'\n", "not valid TOML"),
+        ("[experiment]\nreproduces = 'x'\ntitle = 'x'\nkind = 'matching-bench'\n[experiment.plugins]\nmine = 'pkg.mod:make'\n"
+         "[[variant]]\nname = 'a'\n", "simulate"),
     ],
 )
 def test_malformed_experiment_files_raise_a_config_error_naming_the_problem(tmp_path, body, message):
@@ -195,6 +193,130 @@ def test_malformed_experiment_files_raise_a_config_error_naming_the_problem(tmp_
 def test_unknown_experiment_names_are_refused():
     with pytest.raises(ConfigError, match="unknown experiment 'fig99'.*fig3-parking-lot"):
         resolve_experiments(["fig99"])
+
+
+# --------------------------------------------------------------------------- #
+# Plug-in algorithms: [experiment.plugins]
+# --------------------------------------------------------------------------- #
+
+# Stands for any plug-in: the runner must reach the factory, which proves the path it was given.
+PLUGIN_SOURCE = """
+def make_algorithm(config):
+    raise RuntimeError(f"my-rule factory called for seed {config.run.seed}")
+"""
+
+
+def plugin_repository(root: Path, plugins: str, algorithms: str = '["cvfl", "my-rule", "vanilla"]', extra: str = "") -> Path:
+    """Write ``root/examples/my_rule.py`` and ``root/experiments/plug.toml``; return the latter."""
+    (root / "examples").mkdir(parents=True)
+    (root / "examples" / "my_rule.py").write_text(PLUGIN_SOURCE)
+    (root / "experiments").mkdir()
+    return write_experiment(root / "experiments", "plug", f"""
+        [experiment]
+        reproduces = "nothing (a test)"
+        title = "plug-ins"
+        algorithms = {algorithms}
+        [experiment.plugins]
+        {plugins}
+        {BLOBS_CONFIG}
+        {extra}
+        [[variant]]
+        name = "a"
+        [[variant]]
+        name = "cvfl-only"
+        algorithms = ["cvfl"]
+    """)
+
+
+def test_a_plugin_file_is_taken_from_the_repository_root_and_its_runs_get_its_absolute_path(tmp_path, monkeypatch):
+    repo = tmp_path / "repo"
+    plugin_repository(repo, 'my-rule = "examples/my_rule.py:make_algorithm"',
+                      extra="[config_by_algorithm.my-rule]\nradio.resource_blocks = 2")
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")  # the root is the experiment file's, not the working directory
+    experiment = load_experiment(Path("..") / "repo" / "experiments" / "plug.toml")
+    target = f"{(repo / 'examples' / 'my_rule.py').resolve()}:make_algorithm"
+    assert experiment.algorithms == ("cvfl", "my-rule", "vanilla")
+    assert [v.algorithms for v in experiment.variants] == [("cvfl", "my-rule", "vanilla"), ("cvfl",)]
+    plugin = experiment.plugins["my-rule"]
+    assert (plugin.spec, plugin.target) == ("examples/my_rule.py:make_algorithm", target)
+
+    runs = expand([experiment], seeds=[1, 2], out=tmp_path / "out").runs
+    by_label = {r.label: r for r in runs}
+    assert len(runs) == (3 + 1) * 2
+    mine = by_label["plug/a/my-rule/seed2"]
+    assert mine.algorithm == "my-rule"
+    assert mine.out_dir == tmp_path / "out" / "plug" / "a" / "my-rule" / "seed2"
+    config = mine.config()
+    assert (config.run.algorithm, config.run.seed, config.radio.resource_blocks) == (target, 2, 2)
+    assert [by_label[f"plug/a/{a}/seed1"].config().run.algorithm for a in ("cvfl", "vanilla")] == ["cvfl", "vanilla"]
+    assert by_label["plug/a/cvfl/seed1"].config().radio.resource_blocks == 4
+    assert manifest(experiment, [])["plugins"] == {"my-rule": "examples/my_rule.py:make_algorithm"}
+
+
+def test_a_plugin_by_import_path_or_absolute_file_is_passed_on_as_written(tmp_path):
+    absolute = (tmp_path / "elsewhere" / "rule.py").resolve()
+    absolute.parent.mkdir()
+    absolute.write_text(PLUGIN_SOURCE)
+    path = plugin_repository(tmp_path / "repo", f'mine = "my_package.rules:make_algorithm"\nyours = "{absolute}:make_algorithm"',
+                             algorithms='["cvfl", "mine", "yours"]')
+    experiment = load_experiment(path)
+    assert {n: p.target for n, p in experiment.plugins.items()} == {
+        "mine": "my_package.rules:make_algorithm", "yours": f"{absolute}:make_algorithm"}
+    runs = expand([experiment], seeds=[1], out=tmp_path / "out").runs
+    assert {r.label: r.config().run.algorithm for r in runs} == {
+        "plug/a/cvfl/seed1": "cvfl",
+        "plug/a/mine/seed1": "my_package.rules:make_algorithm",
+        "plug/a/yours/seed1": f"{absolute}:make_algorithm",
+        "plug/cvfl-only/cvfl/seed1": "cvfl",
+    }
+
+
+@pytest.mark.parametrize(
+    "plugins, algorithms, message",
+    [
+        ("", '["cvfl", "random-heads"]', r"unknown algorithm\(s\) 'random-heads'.*\[experiment\.plugins\]"),
+        ('my-rule = "examples/my_rule.py:make_algorithm"', '["cvfl", "my-rul"]', r"unknown algorithm\(s\) 'my-rul'.*my-rule"),
+        ('my-rule = "examples/nothere.py:make_algorithm"', '["cvfl", "my-rule"]', r"repo/examples/nothere\.py' does not exist"),
+        ('my-rule = "examples/my_rule.py"', '["cvfl", "my-rule"]', "expected"),
+        ('my-rule = "examples/my_rule:make_algorithm"', '["cvfl", "my-rule"]', r"ends in \.py"),
+        ('my-rule = "examples/my_rule.py:make-algorithm"', '["cvfl", "my-rule"]', "expected"),
+        ('cvfl = "examples/my_rule.py:make_algorithm"', '["cvfl"]', "built-in"),
+        ('"my/rule" = "examples/my_rule.py:make_algorithm"', '["cvfl"]', "run directory"),
+        ('my-rule = "examples/my_rule.py:make_algorithm"', '["cvfl", "vanilla"]', r"declares 'my-rule'.*does not list"),
+        ("my-rule = 3", '["cvfl", "my-rule"]', "expected"),
+    ],
+)
+def test_bad_plugin_algorithms_are_refused_when_the_file_is_loaded(tmp_path, plugins, algorithms, message):
+    path = plugin_repository(tmp_path / "repo", plugins, algorithms)
+    with pytest.raises(ConfigError, match=message) as error:
+        load_experiment(path)
+    assert "plug.toml" in str(error.value)
+
+
+def test_the_runner_reaches_the_plugin_factory_from_any_directory_and_keeps_its_name(tmp_path, monkeypatch):
+    experiment = load_experiment(plugin_repository(tmp_path / "repo", 'my-rule = "examples/my_rule.py:make_algorithm"'))
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    out = tmp_path / "out"
+    report = run_experiments(expand([experiment], seeds=[1], out=out).runs)
+    assert [o.run.label for o in report.failed] == ["plug/a/my-rule/seed1"]
+    assert "my-rule factory called for seed 1" in report.failed[0].error
+    error = (out / "plug" / "a" / "my-rule" / "seed1" / "error.txt").read_text()
+    assert str((tmp_path / "repo" / "examples" / "my_rule.py").resolve()) in error
+    assert len(report.ran) == 4 and all((out / "plug" / "a" / a / "seed1" / "summary.json").is_file() for a in ("cvfl", "vanilla"))
+
+
+def test_fig5_runs_random_heads_between_cvfl_and_vanilla_wherever_vanilla_runs():
+    experiment = resolve_experiments(["fig5-freeway"])[0]
+    assert experiment.algorithms == ("cvfl", "random-heads", "vanilla")
+    with_vanilla = [v for v in experiment.variants if "vanilla" in v.algorithms]
+    assert with_vanilla and all(v.algorithms == ("cvfl", "random-heads", "vanilla") for v in with_vanilla)
+    assert [v.algorithms for v in experiment.variants if v.name == "mlp-fmnist-time-slotted"] == [("cvfl",)]
+    plugin = experiment.plugins["random-heads"]
+    example = (default_experiments_dir().parent / "examples" / "random_heads.py").resolve()
+    assert (plugin.spec, plugin.target) == ("examples/random_heads.py:make_algorithm", f"{example}:make_algorithm")
+    assert "{{diff:mlp-fmnist:cvfl:random-heads:final_test_accuracy}}" in experiment.notes
 
 
 # --------------------------------------------------------------------------- #
@@ -243,10 +365,7 @@ def test_a_failing_run_is_reported_with_its_config_and_the_others_finish(tmp_pat
     assert all(run_status(r) == "done" for r in runs if r.variant != "broken")
 
 
-def _cvfl(*args, **kw):
-    return subprocess.run([sys.executable, "-m", "cvfl.cli", *args], capture_output=True, text=True, timeout=300, **kw)
-
-
+@pytest.mark.slow
 def test_cli_runs_in_parallel_exits_non_zero_on_a_failure_and_resumes(tmp_path):
     extra = """
         [[variant]]
@@ -256,7 +375,7 @@ def test_cli_runs_in_parallel_exits_non_zero_on_a_failure_and_resumes(tmp_path):
     path = blobs_experiment(tmp_path, extra)
     out = tmp_path / "out"
     cwd = Path(__file__).resolve().parent.parent  # so that workers import tests.test_experiments
-    result = _cvfl("experiment", "run", str(path), "--seeds", "2", "--jobs", "2", "--out", str(out), cwd=cwd)
+    result = run_cli("experiment", "run", str(path), "--seeds", "2", "--jobs", "2", "--out", str(out), cwd=cwd)
     assert result.returncode != 0, result.stderr
     assert result.stderr.strip().splitlines()[-1].startswith("cvfl: error: 4 of 12 runs failed")
     assert "FAILED blobs/broken/cvfl/seed1" in result.stderr and "caught fire" in result.stderr
@@ -269,12 +388,13 @@ def test_cli_runs_in_parallel_exits_non_zero_on_a_failure_and_resumes(tmp_path):
     log = [json.loads(line) for line in (out / "runs-log.jsonl").read_text().splitlines()]
     assert log[-1]["failed"] == 4 and log[-1]["jobs"] == 2 and "--jobs 2" in log[-1]["command"]
 
-    again = _cvfl("experiment", "run", str(path), "--seeds", "2", "--jobs", "2", "--out", str(out), "-q", cwd=cwd)
+    again = run_cli("experiment", "run", str(path), "--seeds", "2", "--jobs", "2", "--out", str(out), "-q", cwd=cwd)
     assert again.returncode != 0 and "12 runs: 4 ran" in again.stdout and "8 already done" in again.stdout
 
 
+@pytest.mark.slow
 def test_list_shows_name_what_it_reproduces_and_configurations():
-    result = _cvfl("experiment", "list", env={"COLUMNS": "200", **_env()})
+    result = run_cli("experiment", "list", env={"COLUMNS": "200", **_env()})
     assert result.returncode == 0, result.stderr
     for experiment in find_experiments():
         line = next(line for line in result.stdout.splitlines() if experiment.name in line)
@@ -287,18 +407,22 @@ def _env():
     return {k: v for k, v in os.environ.items() if k != "COLUMNS"}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("args", [["experiment", "run", "fig99", "--out", "x"], ["report", "nowhere", "--out", "x"]])
 def test_bad_input_is_one_line_and_non_zero(args, tmp_path):
-    result = _cvfl(*args, cwd=tmp_path)
-    assert result.returncode != 0
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("cvfl: error:"), result.stderr
+    assert one_line_error(run_cli(*args, cwd=tmp_path)).startswith("cvfl: error:")
 
 
+@pytest.mark.slow
 def test_malformed_file_on_the_command_line_is_one_line(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[experiment]\nreproduces = 'x'\ntitle = 'x'\n[[variant]]\nname = 'a'\nconfig.radio.rb_sharing = 'sometimes'\n")
-    result = _cvfl("experiment", "run", str(bad), "--out", str(tmp_path / "out"))
-    assert result.returncode != 0
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and "bad.toml" in lines[0] and "rb_sharing" in lines[0], result.stderr
+    line = one_line_error(run_cli("experiment", "run", str(bad), "--out", str(tmp_path / "out")))
+    assert "bad.toml" in line and "rb_sharing" in line
+
+
+@pytest.mark.slow
+def test_an_unknown_plugin_on_the_command_line_is_one_line(tmp_path):
+    path = plugin_repository(tmp_path / "repo", "", algorithms='["cvfl", "random-heads"]')
+    line = one_line_error(run_cli("experiment", "run", str(path), "--out", str(tmp_path / "out")))
+    assert "plug.toml" in line and "'random-heads'" in line and "[experiment.plugins]" in line

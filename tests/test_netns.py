@@ -10,25 +10,20 @@ only delays. Needs root (CI runs as root); skipped elsewhere with the reason.
 
 from __future__ import annotations
 
-import json
+import functools
 import re
 import subprocess
 import sys
-import threading
 
 import pytest
 
-from cvfl.common.config import dump_config, load_config
-from cvfl.common.datasets import DEBIAN_FASHION_MNIST_DIR
-from cvfl.launch import program_command
+from cvfl.common.config import load_config
 from cvfl.simulation import run_simulation
 from tests import netns
+from tests.conftest import CvflServer
 
 _REASON = netns.unavailable()
-pytestmark = [
-    pytest.mark.skipif(_REASON is not None, reason=f"multi-host test: {_REASON}"),
-    pytest.mark.skipif(not DEBIAN_FASHION_MNIST_DIR.is_dir(), reason="needs dataset-fashion-mnist"),
-]
+pytestmark = [pytest.mark.skipif(_REASON is not None, reason=f"multi-host test: {_REASON}"), pytest.mark.slow]
 
 CARS = ["car1", "car2", "car3"]
 SCHEDULE = ("cluster_heads", "members", "n_lost", "n_participants", "n_model_versions", "clustering_round", "uploads")
@@ -36,45 +31,29 @@ SERVER_PORT = 50051
 RUN_TIMEOUT_S = 240  # a hung run fails instead of hanging the suite; runs take well under a minute
 
 
-
-
 def run_across_hosts(testbed: netns.Testbed, config, tmp_path, vehicle_ids: str = "auto"):
     """Run ``config``, the server on host "mec", the k-th vehicle process on CARS[k % 3]; return metrics and V2V hosts.
 
     With ``vehicle_ids="auto"`` the server assigns the ids (as under compose); "explicit" gives process k id k.
     """
-    dump_config(config, tmp_path / "config.toml")
-    mec = testbed.address["mec"]
-    server = testbed.popen("mec", [
-        *program_command("cvfl.server.cli"), "--listen", f"{mec}:{SERVER_PORT}", "--config", str(tmp_path / "config.toml"),
-        "--out", str(tmp_path / "out"), "--events", "--log-level", "INFO",
-    ], stdout=subprocess.PIPE, stderr=open(tmp_path / "server.log", "w"), text=True)
-    watchdog = threading.Timer(RUN_TIMEOUT_S, server.kill)
-    watchdog.start()
+    server = CvflServer(config, tmp_path, listen=f"{testbed.address['mec']}:{SERVER_PORT}",
+                        popen=functools.partial(testbed.popen, "mec"), timeout_s=RUN_TIMEOUT_S)
     try:
-        events = (json.loads(line) for line in server.stdout)
-        listening = next((e for e in events if e["event"] == "listening"), None)
-        assert listening, f"the server never listened; see {tmp_path / 'server.log'}"
-        vehicles = []
-        for k in range(config.run.vehicles):
-            vehicles.append(testbed.popen(CARS[k % len(CARS)], [
-                *program_command("cvfl.vehicle.cli"), "--server", f"{mec}:{SERVER_PORT}",
-                "--vehicle-id", str(k) if vehicle_ids == "explicit" else "auto",
-                # host 0.0.0.0: the server records the address it sees the vehicle call from
-                "--v2v-listen", "0.0.0.0:0", "--log-level", "INFO",
-            ], stdout=subprocess.DEVNULL, stderr=open(tmp_path / f"vehicle-{k}.log", "w")))
-        done = [e for e in events if e["event"] == "done"]
-        assert done, f"the server ended without finishing the run; see {tmp_path / 'server.log'}"
-        assert server.wait(timeout=30) == 0
+        vehicles = [server.start_vehicle(
+            # host 0.0.0.0: the server records the address it sees the vehicle call from
+            "--v2v-listen", "0.0.0.0:0", vehicle_id=k if vehicle_ids == "explicit" else "auto",
+            log_name=f"vehicle-{k}.log", popen=functools.partial(testbed.popen, CARS[k % len(CARS)]),
+        ) for k in range(config.run.vehicles)]
+        server.next("done")
+        assert server.process.wait(timeout=RUN_TIMEOUT_S) == 0, f"see {server.log}"
         for vehicle in vehicles:  # SHUTDOWN reached every vehicle: each exits by itself, successfully
             assert vehicle.wait(timeout=30) == 0
     finally:
-        watchdog.cancel()
-    metrics = [json.loads(line) for line in (tmp_path / "out" / "metrics.jsonl").read_text().splitlines()]
+        server.stop()
     # "vehicle 3 joined (V2V at 10.77.0.3:41234)": where each vehicle's V2V service really is
     v2v_host = {int(k): host for k, host in re.findall(r"vehicle (\d+) joined \(V2V at ([\d.]+):\d+\)",
-                                                        (tmp_path / "server.log").read_text())}
-    return metrics, v2v_host
+                                                        server.log.read_text())}
+    return server.metrics(), v2v_host
 
 
 def assert_same_schedule(networked, simulated):
@@ -115,6 +94,7 @@ def refused_after_s(testbed, src: str, dst: str) -> float:
     return float(probe.communicate(timeout=30)[0])
 
 
+@pytest.mark.fmnist
 def test_shift_run_across_hosts_has_the_loopback_schedule(testbed_factory, tmp_path):
     config = load_config(None, ["clustering.round=3", "clustering.fraction=1.0"],
                          vehicles=10, rounds=4, seed=1, shift=True)
@@ -129,6 +109,7 @@ def test_shift_run_across_hosts_has_the_loopback_schedule(testbed_factory, tmp_p
     assert_nothing_left(testbed)
 
 
+@pytest.mark.fmnist
 @pytest.mark.parametrize("link", ["netem", "userspace"])
 def test_delay_and_loss_on_every_link_leave_the_schedule_unchanged(testbed_factory, tmp_path, link):
     if link == "netem" and (reason := netns.netem_unavailable()):

@@ -13,8 +13,10 @@ from cvfl.common.config import dump_config, load_config
 from cvfl.common.datasets import DEBIAN_FASHION_MNIST_DIR
 from cvfl.launch import launch, program_command, stop_all
 from cvfl.simulation import run_simulation
+from tests.conftest import assert_same_metrics
 
 pytestmark = pytest.mark.skipif(not DEBIAN_FASHION_MNIST_DIR.is_dir(), reason="needs dataset-fashion-mnist")
+pytestmark = [pytestmark, pytest.mark.slow]  # 11-process runs, kills and restarts: left out of `make test-fast`
 
 
 
@@ -40,10 +42,7 @@ def test_launch_writes_the_same_outputs_as_simulate(shift_runs):
 
 def test_launch_equals_simulate_round_by_round(shift_runs):
     _, _, networked, simulated, _ = shift_runs
-    for net, sim in zip(networked, simulated):
-        for key in ("cluster_heads", "members", "n_lost", "n_participants", "n_model_versions", "clustering_round"):
-            assert net[key] == sim[key], (net["round"], key)
-    assert abs(networked[-1]["test_accuracy"] - simulated[-1]["test_accuracy"]) <= 0.005
+    assert_same_metrics(networked, simulated)  # every field but the wall-clock timings
 
 
 def test_shift_run_crosses_t_c_and_ends_with_two_versions(shift_runs):

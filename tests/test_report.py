@@ -15,6 +15,7 @@ from cvfl.experiments import Skipped, load_experiment, manifest
 from cvfl.report import (
     build_report,
     curves_table,
+    diff_table,
     fill_placeholders,
     gap_table,
     grid_tables,
@@ -36,6 +37,18 @@ def _write_experiment(root: Path, toml: str, skipped=()) -> Path:
     directory.mkdir(parents=True)
     (directory / "experiment.json").write_text(json.dumps(manifest(experiment, list(skipped))))
     return directory
+
+
+def _add_algorithm(directory: Path, algorithm: str, variants: set[str]) -> None:
+    """Add ``algorithm`` after CVFL to the manifest's experiment and to ``variants``.
+
+    What an experiment file listing the method would give, without depending on which methods it may list.
+    """
+    path = directory / "experiment.json"
+    data = json.loads(path.read_text())
+    for entry in [data] + [v for v in data["variants"] if v["name"] in variants]:
+        entry["algorithms"].insert(entry["algorithms"].index("cvfl") + 1, algorithm)
+    path.write_text(json.dumps(data))
 
 
 def _write_run(directory: Path, overrides: list[str], accuracy: list[float], participants: int = 12, heads: int = 4,
@@ -146,6 +159,93 @@ def test_shift_runs_mark_step_5_and_exclude_its_round_from_participants(tmp_path
     assert "| 6.00 ± 0.00 |" in curves_table(data)
 
 
+THREE_TOML = """
+    [experiment]
+    name = "figz"
+    reproduces = "Fig. Z"
+    title = "freeway"
+    notes = "Over random heads: {{diff:mlp:cvfl:random-heads:final_test_accuracy}}; random heads over vanilla: {{diff:mlp:random-heads:vanilla:final_test_accuracy}}; at round 2: {{diff:mlp:cvfl:random-heads:test_accuracy@2}}; over vanilla: {{gap:mlp:final_test_accuracy}}; {{diff:mlp-slotted:cvfl:random-heads:final_test_accuracy}}; {{diff:mlp:cvfl:random:final_test_accuracy}}; {{diff:mlp:cvfl:final_test_accuracy}}."
+    [config]
+    run.scenario = "freeway"
+    [[variant]]
+    name = "mlp"
+    label = "MLP · Fashion-MNIST"
+    paper.cvfl = { final_local_accuracy = [68.74, 9.0] }
+    paper.vanilla = { final_local_accuracy = [66.79, 10.0] }
+    [[variant]]
+    name = "mlp-slotted"
+    label = "time-slotted"
+    panel = "MLP · Fashion-MNIST"
+    algorithms = ["cvfl"]
+    config.radio = { rb_sharing = "time-slotted", round_deadline_s = 2.3 }
+    [report]
+    figure = "curves"
+    curves = ["test_accuracy"]
+"""
+
+
+@pytest.fixture
+def three(tmp_path):
+    """Fig. 5's shape: CVFL, random heads and vanilla FL in one variant, a CVFL-only variant in the same panel."""
+    directory = _write_experiment(tmp_path, THREE_TOML)
+    _add_algorithm(directory, "random-heads", {"mlp"})
+    finals = {"cvfl": (0.70, 0.72, 0.74), "random-heads": (0.66, 0.69, 0.69), "vanilla": (0.65, 0.67, 0.69)}
+    # every run's config.toml is CVFL's: the report reads a method from its run directory, not from run.algorithm
+    for seed_index, seed in enumerate(SEEDS):
+        for algorithm, at_round_2 in (("cvfl", 0.5), ("random-heads", 0.45), ("vanilla", 0.4)):
+            _write_run(directory / "mlp" / algorithm / f"seed{seed}", [f"run.seed={seed}"],
+                       [0.3, at_round_2, finals[algorithm][seed_index]], participants=10 if algorithm == "random-heads" else 12)
+        _write_run(directory / "mlp-slotted" / "cvfl" / f"seed{seed}", [f"run.seed={seed}"], [0.3, 0.5, 0.75])
+    return load_experiments([tmp_path / "out"])[0]
+
+
+def test_curves_draw_every_method_each_in_its_own_colour(three):
+    figure = plot_curves(three)
+    (ax,) = figure.axes
+    labels = [line.get_label() for line in ax.get_lines()]
+    assert labels == ["CVFL (3 seeds)", "random heads (3 seeds)", "vanilla FL (3 seeds)", "CVFL · time-slotted (3 seeds)"]
+    colors = [line.get_color() for line in ax.get_lines()]
+    assert colors == ["tab:blue", "tab:green", "tab:orange", "tab:purple"]  # CVFL's second shade skips random heads' green
+    assert np.allclose(ax.get_lines()[1].get_ydata(), [30, 45, 68])
+    assert sum(isinstance(c, PolyCollection) for c in ax.collections) == 4
+    assert "random heads (3 seeds)" in _legend_texts(figure)
+
+
+def test_tables_with_three_methods_give_each_a_row_and_cvfl_minus_random_heads_paired_by_seed(three):
+    table = curves_table(three)
+    row = next(line for line in table.splitlines() if line.startswith("| MLP · Fashion-MNIST | random heads"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[2] == "—" and cells[3] == "68.00 ± 1.73" and cells[5] == "10.00 ± 0.00" and cells[6] == "3"
+    assert "| MLP · Fashion-MNIST | +1.9 | +5.0 ± 0.0 | +5.0 ± 0.0 | 3 |" in gap_table(three)  # still CVFL − vanilla
+    diffs = diff_table(three)
+    assert "CVFL − it" in diffs.splitlines()[0]
+    # paired by seed: 70 − 66, 72 − 69, 74 − 69 = 4, 3, 5
+    assert diffs.splitlines()[2:] == ["| MLP · Fashion-MNIST | random heads | +4.0 ± 1.0 | +4.0 ± 1.0 | 3 |"]
+
+
+def test_diff_placeholder_is_method_a_minus_method_b_paired_by_seed(three):
+    text = fill_placeholders(three.manifest["notes"], three)
+    parts = text.rstrip(".").split("; ")
+    assert parts[:5] == ["Over random heads: +4.0 ± 1.0", "random heads over vanilla: +1.0 ± 1.0", "at round 2: +5.0 ± 0.0",
+                         "over vanilla: +5.0 ± 0.0", "n/a"]  # random heads did not run the time-slotted variant
+    assert parts[5].startswith("**[bad placeholder {{diff:mlp:cvfl:random:final_test_accuracy}}: ")
+    assert "unknown algorithm 'random' (this experiment runs cvfl, random-heads, vanilla)" in parts[5]
+    assert parts[6].startswith("**[bad placeholder {{diff:mlp:cvfl:final_test_accuracy}}")
+
+
+def test_page_with_three_methods_has_the_diff_table_and_the_filled_notes(tmp_path, three):
+    result = build_report([three.directory.parent], tmp_path / "docs")
+    page = result.page.read_text()
+    assert "| MLP · Fashion-MNIST | random heads | +4.0 ± 1.0 | +4.0 ± 1.0 | 3 |" in page
+    assert "Over random heads: +4.0 ± 1.0; " in page
+    assert "| Fig. Z | MLP · Fashion-MNIST: CVFL − vanilla FL (points) | +1.9 | +5.0 ± 0.0 (test) |  |" in page
+    assert [p.name for p in result.figures] == ["figz.png"]
+
+
+def test_an_experiment_without_a_third_method_has_no_diff_table(curves):
+    assert diff_table(curves) == ""
+
+
 GRID_TOML = """
     [experiment]
     name = "tablex"
@@ -221,6 +321,30 @@ def test_grid_figure_and_tables_put_ours_next_to_the_paper(grid):
     assert "| 3 | ours, time-slotted RBs | 4.00 ± 0.00 | 4.00 ± 0.00 |" in tables
     assert "| 2 | ours, exclusive RBs | 6.00 ± 0.00 | 6.00 ± 0.00 |" in tables  # participants
     assert "Ours, no deadline: cluster-heads per round 29.00 ± 0.00 (3 seeds)." in tables
+
+
+def test_grid_with_several_methods_gives_each_method_its_own_line_and_rows(tmp_path):
+    directory = _write_experiment(tmp_path, GRID_TOML)
+    exclusive = {f"exclusive-rb{q}-bits{bits}" for q in (2, 3) for bits in (160000, 320000)}
+    _add_algorithm(directory, "random-heads", exclusive | {"slotted-free"})
+    for q in (2, 3):
+        for bits in (160000, 320000):
+            for algorithm, extra in (("cvfl", 0), ("random-heads", 1)):
+                for seed in SEEDS:
+                    _write_run(directory / f"exclusive-rb{q}-bits{bits}" / algorithm / f"seed{seed}",
+                               [f"radio.resource_blocks={q}", f"radio.model_size_bits={bits}"],
+                               [0.5, 0.6], heads=q + extra, participants=3 * q)
+    for seed in SEEDS:
+        _write_run(directory / "slotted-free" / "cvfl" / f"seed{seed}", [], [0.5], heads=29, participants=30)
+    data = load_experiments([tmp_path / "out"])[0]
+    legend = _legend_texts(plot_grid(data))
+    assert "ours, exclusive RBs (CVFL) · 160 kbit" in legend and "ours, exclusive RBs (random heads) · 320 kbit" in legend
+    tables = grid_tables(data)
+    assert "| 2 | ours, exclusive RBs (CVFL) | 2.00 ± 0.00 | 2.00 ± 0.00 |" in tables
+    assert "| 2 | ours, exclusive RBs (random heads) | 3.00 ± 0.00 | 3.00 ± 0.00 |" in tables
+    assert "| 3 | ours, exclusive RBs (random heads) | 4.00 ± 0.00 | 4.00 ± 0.00 |" in tables
+    assert "Ours, no deadline (CVFL): cluster-heads per round 29.00 ± 0.00 (3 seeds)." in tables
+    assert "no deadline (random heads)" not in tables  # listed there, but it did not run
 
 
 @pytest.fixture

@@ -4,16 +4,15 @@ Each bad message gets a status a person can act on; the service keeps serving;
 what it aggregates is exactly what it would be without the bad message.
 """
 
-from concurrent.futures import ThreadPoolExecutor
-
 import grpc
 import numpy as np
 import pytest
 
 from cvfl.common.aggregation import Update, apply_updates, fedavg
-from cvfl.common.wire import PROTOCOL_VERSION, channel_options, update_chunks
-from cvfl.server.engine import RoundPlan, VehiclePlan
-from cvfl.server.service import RemoteFleet, serve
+from cvfl.common.wire import PROTOCOL_VERSION, update_chunks
+from cvfl.rounds.messages import RoundPlan, VehiclePlan
+from cvfl.rounds.settlement import settle
+from cvfl.server.service import RemoteFleet
 from cvfl.v1 import cvfl_pb2 as pb
 from cvfl.v1 import cvfl_pb2_grpc as rpc
 from cvfl.vehicle.v2v import HeadService
@@ -27,10 +26,19 @@ def _delta(seed, size=P):
     return np.random.default_rng(seed).normal(size=size).astype(np.float32)
 
 
-def _header(vehicle, round_index=3, version=0, num_samples=None, contributors=None, protocol=PROTOCOL_VERSION):
+def _header(vehicle, round_index=3, version=0, num_samples=None, contributors=None, protocol=PROTOCOL_VERSION,
+            train_loss=0.5, member_losses=None):
+    member_losses = member_losses or {}
     return pb.UpdateHeader(protocol_version=protocol, vehicle_id=vehicle, round=round_index, model_version=version,
                            num_samples=SAMPLES.get(vehicle, 1) if num_samples is None else num_samples,
-                           contributors=[vehicle] if contributors is None else contributors)
+                           contributors=[vehicle] if contributors is None else contributors, train_loss=train_loss,
+                           member_losses_ids=list(member_losses), member_losses=list(member_losses.values()))
+
+
+def _received(fleet):
+    """Return what the round would deliver now: the settlement of the fleet's uploads."""
+    plan = RoundPlan(fleet.round, tuple(sorted(fleet.plans.values(), key=lambda p: p.vehicle_id)))
+    return settle(plan, fleet.uploads).received
 
 
 def _expect(call, code, text):
@@ -42,10 +50,9 @@ def _expect(call, code, text):
 
 
 @pytest.fixture
-def mec():
+def mec(grpc_loopback):
     fleet = RemoteFleet("", P, 10, vehicles=5, grace_s=2.0, max_message_bytes=LIMIT)
-    server, port = serve(fleet, "127.0.0.1:0", LIMIT)
-    channel = grpc.insecure_channel(f"127.0.0.1:{port}", options=channel_options(10 * LIMIT))
+    channel = grpc_loopback.mec(fleet, LIMIT)
     stub = rpc.MecStub(channel)
     for k in SAMPLES:
         stub.Join(pb.JoinRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=k, v2v_address=f"127.0.0.1:{9000 + k}"))
@@ -59,9 +66,7 @@ def mec():
     ))
     base = [np.zeros(P, dtype=np.float32)]
     fleet.open_round(plan, base)
-    yield fleet, stub, channel, base
-    channel.close()
-    server.stop(None)
+    return fleet, stub, channel, base
 
 
 def _upload(stub, header, delta):
@@ -99,6 +104,15 @@ BAD_UPLOADS = {
     "contributor not in the cluster": (lambda s, ch: _upload(s, _header(0, num_samples=500, contributors=[0, 3]), _delta(2)),
                                        C.INVALID_ARGUMENT, "name only its planned members [1, 2]"),
     "past its emulated deadline": (lambda s, ch: _upload(s, _header(3), _delta(3)), C.DEADLINE_EXCEEDED, "deadline missed"),
+    "loss of a vehicle outside the cluster": (
+        lambda s, ch: _upload(s, _header(0, num_samples=600, contributors=[0, 1, 2], member_losses={1: 0.1, 4: 0.2}), _delta(2)),
+        C.INVALID_ARGUMENT, "outside the cluster"),
+    "non-finite loss": (lambda s, ch: _upload(s, _header(4, train_loss=float("nan")), _delta(1)), C.INVALID_ARGUMENT,
+                        "finite and ≥ 0"),
+    "member losses without ids": (
+        lambda s, ch: _upload(s, pb.UpdateHeader(protocol_version=PROTOCOL_VERSION, vehicle_id=0, round=3, num_samples=600,
+                                                 contributors=[0, 1, 2], member_losses=[0.1]), _delta(2)),
+        C.INVALID_ARGUMENT, "one loss per distinct member id"),
 }
 GOOD = [(_header(0, num_samples=600, contributors=[0, 1, 2]), 2), (_header(4), 4)]
 
@@ -111,8 +125,8 @@ def test_a_bad_upload_is_refused_and_changes_nothing(mec, case):
     # the service still serves, and aggregates exactly the good uploads
     for header, seed in GOOD:
         _upload(stub, header, _delta(seed))
-    assert sorted(fleet.received) == [0, 4]
-    received = [fleet.received[k].update for k in sorted(fleet.received)]
+    assert [r.sender_id for r in _received(fleet)] == [0, 4]
+    received = [r.update for r in _received(fleet)]
     expected = [Update(_delta(2), 600), Update(_delta(4), 500)]
     np.testing.assert_array_equal(apply_updates({0: base[0]}, received)[0], apply_updates({0: base[0]}, expected)[0])
 
@@ -121,10 +135,11 @@ def test_a_duplicate_upload_is_refused(mec):
     fleet, stub, _, _ = mec
     _upload(stub, _header(4), _delta(4))
     _expect(lambda: _upload(stub, _header(4), _delta(5)), C.ALREADY_EXISTS, "already uploaded")
-    np.testing.assert_array_equal(fleet.received[4].update.delta, _delta(4))  # the first one stands
-    _expect(lambda: _upload(stub, _header(3), _delta(3)), C.DEADLINE_EXCEEDED, "deadline missed")
+    np.testing.assert_array_equal(fleet.uploads[4].update.delta, _delta(4))  # the first one stands
+    _expect(lambda: _upload(stub, _header(3, train_loss=0.7), _delta(3)), C.DEADLINE_EXCEEDED, "deadline missed")
     _expect(lambda: _upload(stub, _header(3), _delta(3)), C.ALREADY_EXISTS, "already uploaded")
-    assert fleet.refused == {3}
+    assert [r.sender_id for r in _received(fleet)] == [4]  # the late one is refused ...
+    assert fleet.uploads[3].losses == {3: 0.7}  # ... but its vehicle trained: its loss counts in train_loss
 
 
 def test_bad_join_and_feedback(mec):
@@ -150,15 +165,10 @@ def test_bad_join_and_feedback(mec):
 
 
 @pytest.fixture
-def head():
+def head(grpc_loopback):
     service = HeadService(vehicle_id=0, num_parameters=P, max_message_bytes=LIMIT, plan_wait_s=0.2)
-    server = grpc.server(ThreadPoolExecutor(4), handlers=service.handlers(), options=channel_options(LIMIT))
-    port = server.add_insecure_port("127.0.0.1:0")
-    server.start()
-    channel = grpc.insecure_channel(f"127.0.0.1:{port}", options=channel_options(10 * LIMIT))
-    yield service, rpc.V2VStub(channel), channel
-    channel.close()
-    server.stop(None)
+    channel = grpc_loopback.head(service, LIMIT)
+    return service, rpc.V2VStub(channel), channel
 
 
 HEAD_PLAN = pb.Plan(role="head", model_version=0, members=[
@@ -193,10 +203,12 @@ def test_a_bad_submission_to_a_head_is_refused_and_changes_nothing(head, case):
     send, code, text = BAD_SUBMISSIONS[case]
     _expect(lambda: send(stub, channel), code, text)
     _submit(stub, _header(1, round_index=5), _delta(1))  # the member's good update still goes through
-    _expect(lambda: _submit(stub, _header(2, round_index=5), _delta(2)), C.DEADLINE_EXCEEDED, "deadline missed")
-    accepted = service.collect(timeout_s=1.0)  # both members resolved: returns at once
+    _expect(lambda: _submit(stub, _header(2, round_index=5, train_loss=0.25), _delta(2)), C.DEADLINE_EXCEEDED,
+            "deadline missed")
+    accepted, losses = service.collect(timeout_s=1.0)  # both members resolved: returns at once
     assert sorted(accepted) == [1]
-    np.testing.assert_array_equal(accepted[1][0].delta, _delta(1))
+    np.testing.assert_array_equal(accepted[1].delta, _delta(1))
+    assert losses == {1: 0.5, 2: 0.25}  # the late member trained too: the head reports its loss
 
 
 def test_a_vehicle_that_is_not_a_head_refuses_updates(head):
@@ -210,8 +222,8 @@ def test_a_duplicate_or_late_submission_to_a_head_is_refused(head):
     service.begin(5, HEAD_PLAN)
     _submit(stub, _header(1, round_index=5), _delta(1))
     _expect(lambda: _submit(stub, _header(1, round_index=5), _delta(3)), C.ALREADY_EXISTS, "already submitted")
-    accepted = service.collect(timeout_s=0.5)  # member 2 never comes: the wait ends
-    np.testing.assert_array_equal(accepted[1][0].delta, _delta(1))  # the first one stands
+    accepted, _ = service.collect(timeout_s=0.5)  # member 2 never comes: the wait ends
+    np.testing.assert_array_equal(accepted[1].delta, _delta(1))  # the first one stands
     _expect(lambda: _submit(stub, _header(2, round_index=5), _delta(2)), C.FAILED_PRECONDITION, "has closed its cluster")
 
 
@@ -225,28 +237,23 @@ def test_head_waits_for_a_member_that_is_still_coming(head):
     sender = threading.Thread(target=lambda: stub.Submit(update_chunks(_header(1, round_index=6), _delta(1)), timeout=5))
     sender.start()
     service.begin(6, plan)
-    accepted = service.collect(timeout_s=5.0)
+    accepted, _ = service.collect(timeout_s=5.0)
     sender.join()
     assert list(accepted) == [1]
-    assert fedavg([accepted[1][0]]).num_samples == 200
+    assert fedavg([accepted[1]]).num_samples == 200
 
 
-def test_join_assigns_free_ids_and_fills_in_the_callers_address():
+def test_join_assigns_free_ids_and_fills_in_the_callers_address(grpc_loopback):
     fleet = RemoteFleet("", P, 10, vehicles=3, grace_s=1.0, max_message_bytes=LIMIT)
-    server, port = serve(fleet, "127.0.0.1:0", LIMIT)
-    try:
-        with grpc.insecure_channel(f"127.0.0.1:{port}") as channel:
-            stub = rpc.MecStub(channel)
-            stub.Join(pb.JoinRequest(protocol_version=1, vehicle_id=1, v2v_address="10.0.0.9:7000"))
-            ids = [stub.Join(pb.JoinRequest(protocol_version=1, vehicle_id=-1, v2v_address="0.0.0.0:7001")).vehicle_id
-                   for _ in range(2)]
-            assert ids == [0, 2]
-            # joined but not yet subscribed (still loading its data): the ids stay taken
-            _expect(lambda: stub.Join(pb.JoinRequest(protocol_version=1, vehicle_id=-1, v2v_address="0.0.0.0:1")),
-                    C.RESOURCE_EXHAUSTED, "all 3 vehicle ids are taken")
-            assert fleet.links[0].v2v_address == "127.0.0.1:7001"  # where the server saw it come from
-            assert fleet.links[1].v2v_address == "10.0.0.9:7000"  # an explicit address is kept
-            _expect(lambda: stub.Join(pb.JoinRequest(protocol_version=1, vehicle_id=0, v2v_address="nowhere")),
-                    C.INVALID_ARGUMENT, "host:port")
-    finally:
-        server.stop(None)
+    stub = rpc.MecStub(grpc_loopback.mec(fleet, LIMIT))
+    stub.Join(pb.JoinRequest(protocol_version=1, vehicle_id=1, v2v_address="10.0.0.9:7000"))
+    ids = [stub.Join(pb.JoinRequest(protocol_version=1, vehicle_id=-1, v2v_address="0.0.0.0:7001")).vehicle_id
+           for _ in range(2)]
+    assert ids == [0, 2]
+    # joined but not yet subscribed (still loading its data): the ids stay taken
+    _expect(lambda: stub.Join(pb.JoinRequest(protocol_version=1, vehicle_id=-1, v2v_address="0.0.0.0:1")),
+            C.RESOURCE_EXHAUSTED, "all 3 vehicle ids are taken")
+    assert fleet.links[0].v2v_address == "127.0.0.1:7001"  # where the server saw it come from
+    assert fleet.links[1].v2v_address == "10.0.0.9:7000"  # an explicit address is kept
+    _expect(lambda: stub.Join(pb.JoinRequest(protocol_version=1, vehicle_id=0, v2v_address="nowhere")),
+            C.INVALID_ARGUMENT, "host:port")

@@ -1,19 +1,18 @@
-"""End-to-end: ``cvfl simulate`` in-process, its outputs, determinism and bad input."""
+"""End-to-end: ``cvfl simulate`` in-process, its outputs, determinism and bad input.
+
+The runs use the tiny task of tests/blobs.py, except the one that checks the outputs
+of the paper's own set-up (Fashion-MNIST and its MLP).
+"""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from cvfl.common.config import load_config
-from cvfl.common.datasets import DEBIAN_FASHION_MNIST_DIR
-from cvfl.simulation import run_simulation, strip_timing
-
-needs_fmnist = pytest.mark.skipif(
-    not DEBIAN_FASHION_MNIST_DIR.is_dir(), reason="needs Debian's dataset-fashion-mnist (apt-get install dataset-fashion-mnist)"
-)
+from cvfl.server.runner import strip_timing
+from cvfl.simulation import run_simulation
+from tests.conftest import blobs_config, one_line_error, run_cli
 
 REQUIRED = {
     "round", "algorithm", "n_model_versions", "n_cluster_heads", "n_members", "n_participants", "n_lost",
@@ -22,18 +21,17 @@ REQUIRED = {
 }
 
 
-def _small(**options):
-    overrides = options.pop("set", [])
-    return load_config(None, overrides, rounds=options.pop("rounds", 3), vehicles=options.pop("vehicles", 12), **options)
+def _fmnist(**options):
+    return load_config(None, [], rounds=3, vehicles=12, **options)
 
 
 def _lines(path):
     return [json.loads(line) for line in path.read_text().splitlines()]
 
 
-@needs_fmnist
+@pytest.mark.fmnist
 def test_outputs_and_fields(tmp_path):
-    history, summary = run_simulation(_small(seed=3), tmp_path)
+    history, summary = run_simulation(_fmnist(seed=3), tmp_path)
     lines = _lines(tmp_path / "metrics.jsonl")
     assert len(lines) == 3 and REQUIRED <= set(lines[0])
     assert lines == json.loads(json.dumps(history))
@@ -41,7 +39,7 @@ def test_outputs_and_fields(tmp_path):
     assert saved["final_test_accuracy"] == lines[-1]["test_accuracy"]
     assert saved["best_test_accuracy"] == max(m["test_accuracy"] for m in lines)
     assert saved["mean_n_participants"] == pytest.approx(np.mean([m["n_participants"] for m in lines]))
-    assert load_config(tmp_path / "config.toml") == _small(seed=3)
+    assert load_config(tmp_path / "config.toml") == _fmnist(seed=3)
     for m in lines:
         # every participant is a head or a member delivered through its head
         assert m["n_participants"] + m["n_lost"] <= m["n_cluster_heads"] + m["n_members"]
@@ -49,20 +47,18 @@ def test_outputs_and_fields(tmp_path):
         assert m["rb_used"] <= 4 and m["n_cluster_heads"] <= 4  # exclusive RBs
 
 
-@needs_fmnist
 def test_same_seed_gives_identical_metrics_apart_from_timing(tmp_path):
-    run_simulation(_small(seed=5, shift=True, set=["clustering.round=2"]), tmp_path / "a")
-    run_simulation(_small(seed=5, shift=True, set=["clustering.round=2"]), tmp_path / "b")
+    run_simulation(blobs_config("clustering.round=2", seed=5, shift=True), tmp_path / "a")
+    run_simulation(blobs_config("clustering.round=2", seed=5, shift=True), tmp_path / "b")
     a, b = _lines(tmp_path / "a" / "metrics.jsonl"), _lines(tmp_path / "b" / "metrics.jsonl")
     assert [strip_timing(m) for m in a] == [strip_timing(m) for m in b]
-    run_simulation(_small(seed=6, shift=True, set=["clustering.round=2"]), tmp_path / "c")
+    run_simulation(blobs_config("clustering.round=2", seed=6, shift=True), tmp_path / "c")
     c = _lines(tmp_path / "c" / "metrics.jsonl")
     assert [strip_timing(m) for m in a] != [strip_timing(m) for m in c]
 
 
-@needs_fmnist
-def test_shift_run_crosses_t_c_and_ends_with_two_versions(tmp_path):
-    history, _ = run_simulation(_small(seed=1, shift=True, rounds=4, set=["clustering.round=2", "clustering.fraction=1.0"]))
+def test_shift_run_crosses_t_c_and_ends_with_two_versions():
+    history, _ = run_simulation(blobs_config("clustering.round=2", "clustering.fraction=1.0", seed=1, shift=True, rounds=4))
     versions = [m["n_model_versions"] for m in history]
     assert versions[0] == 1 and versions[-1] == 2
     assert [m["clustering_round"] for m in history] == [False, True, False, False]
@@ -70,27 +66,22 @@ def test_shift_run_crosses_t_c_and_ends_with_two_versions(tmp_path):
     assert history[1]["n_cluster_heads"] == 0 and history[1]["n_participants"] >= 2
 
 
-@needs_fmnist
-def test_vanilla_uploads_directly(tmp_path):
-    history, _ = run_simulation(_small(seed=2, algorithm="vanilla"))
+def test_vanilla_uploads_directly():
+    history, _ = run_simulation(blobs_config(seed=2, algorithm="vanilla"))
     for m in history:
         assert m["n_cluster_heads"] == 0 and m["n_members"] == 0
         assert 1 <= m["n_participants"] <= 4
 
 
-@needs_fmnist
-def test_late_training_makes_members_miss_their_deadline(tmp_path):
+def test_late_training_makes_members_miss_their_deadline():
     # Training 30× slower than each vehicle's estimate: members arrive after their head stopped collecting.
-    history, _ = run_simulation(_small(seed=4, set=["training.time_jitter=30.0", "training.batch_seconds=0.05"]))
+    history, _ = run_simulation(blobs_config("training.time_jitter=30.0", "training.batch_seconds=0.05", seed=4))
     assert sum(m["n_lost"] for m in history) > 0
     for m in history:
         assert m["n_participants"] + m["n_lost"] == m["n_cluster_heads"] + m["n_members"]
 
 
-def _cli(*args, cwd):
-    return subprocess.run([sys.executable, "-m", "cvfl.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=120)
-
-
+@pytest.mark.slow  # programs in fresh interpreters
 @pytest.mark.parametrize(
     "args, message",
     [
@@ -104,16 +95,12 @@ def _cli(*args, cwd):
 )
 def test_bad_input_exits_non_zero_with_one_clear_line(tmp_path, args, message):
     (tmp_path / "bad.toml").write_text("[run\nrounds=")
-    result = _cli("simulate", *args, "--out", str(tmp_path / "out"), cwd=tmp_path)
-    assert result.returncode != 0
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1, result.stderr
-    assert lines[0].startswith("cvfl: error:") and message in lines[0]
-    assert "Traceback" not in result.stderr + result.stdout
+    line = one_line_error(run_cli("simulate", *args, "--out", str(tmp_path / "out"), cwd=tmp_path))
+    assert line.startswith("cvfl: error:") and message in line
 
 
+@pytest.mark.slow  # a program in a fresh interpreter
 def test_missing_dataset_in_data_dir_is_one_clear_line(tmp_path):
-    result = _cli("simulate", "--dataset", "mnist", "--data-dir", str(tmp_path), "--out", str(tmp_path / "o"), cwd=tmp_path)
-    assert result.returncode != 0
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and "cvfl: error:" in lines[0] and "mnist" in lines[0], result.stderr
+    result = run_cli("simulate", "--dataset", "mnist", "--data-dir", str(tmp_path), "--out", str(tmp_path / "o"), cwd=tmp_path)
+    line = one_line_error(result)
+    assert "cvfl: error:" in line and "mnist" in line

@@ -7,11 +7,11 @@ from cvfl.common.errors import ConfigError
 from cvfl.common.task import load_task
 from cvfl.simulation import run_simulation
 from tests.blobs import Blobs
+from tests.conftest import blobs_config
 
 
 def test_a_user_task_runs_through_the_whole_engine():
-    config = load_config(None, ["run.task=tests.blobs:make_blobs", "data.num_shards=60", "data.max_shards=8"],
-                         rounds=4, vehicles=8, seed=0)
+    config = blobs_config(rounds=4, vehicles=8, seed=0)
     before = Blobs.train_calls
     history, summary = run_simulation(config)
     assert Blobs.train_calls - before == sum(m["n_cluster_heads"] + m["n_members"] for m in history)
@@ -20,7 +20,7 @@ def test_a_user_task_runs_through_the_whole_engine():
 
 @pytest.mark.parametrize(
     "path, message",
-    [("tests.blobs", "expected 'module:callable'"), ("tests.blobs:absent", "cannot be imported"),
+    [("tests.blobs", "expected 'module:name'"), ("tests.blobs:absent", "cannot be imported"),
      ("no_such_module:make", "cannot be imported"), ("tests.blobs:not_a_task", "returned an object without")],
 )
 def test_bad_task_paths_are_clear_errors(path, message):

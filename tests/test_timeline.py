@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from cvfl.server.timeline import actual_training_s, on_time, slotted_direct_uploads, transfer_s
+from cvfl.rounds.timeline import actual_training_s, on_time, slotted_direct_uploads, transfer_s
 
 
 def test_transfer_time_is_size_over_rate():

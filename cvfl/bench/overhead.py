@@ -18,8 +18,9 @@ import torch
 from torch import nn
 
 from cvfl.common.config import Config
-from cvfl.server.engine import RoundPlan
-from cvfl.simulation import LocalFleet, build_simulation, summarize
+from cvfl.rounds.messages import RoundPlan
+from cvfl.server.runner import build_engine, prepare_run, summarize
+from cvfl.simulation import LocalFleet, local_fleet
 
 
 class RecordingFleet:
@@ -88,9 +89,10 @@ def plain_pytorch_replay(fleet: LocalFleet, log: list, initial: np.ndarray, conf
 
 def run_overhead_bench(config: Config) -> dict:
     """Return wall times of the cvfl run and of its plain-PyTorch replay, and their ratio."""
-    engine, fleet = build_simulation(config)
+    setup = prepare_run(config)
+    fleet = local_fleet(config, setup)
     recorder = RecordingFleet(fleet)
-    engine.fleet = recorder
+    engine = build_engine(config, setup, recorder)
     initial = engine.state.versions[0].copy()
     # torch imports its compiler stack the first time an optimizer is built (~1 s):
     # pay that once, outside both timings.

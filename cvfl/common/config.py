@@ -23,15 +23,18 @@ import tomli_w
 
 from cvfl.common.errors import ConfigError
 
-SCENARIOS = ("freeway", "parking-lot")
-DATASETS = ("fmnist", "mnist")
-MODELS = ("mlp", "cnn")
-ALGORITHMS = ("cvfl", "vanilla")
-MOBILITY = ("resample", "continuous")
-RB_SHARING = ("exclusive", "time-slotted")
-LINKAGES = ("average", "complete", "single", "weighted")
-CLUSTERING_MODES = ("auto", "on", "off")
-SIZE_NORMALISATION = ("max", "sum")
+from cvfl.common.choices import (
+    ALGORITHMS,
+    CLUSTERING_MODES,
+    DATASETS,
+    LINKAGES,
+    MATCHING_METHODS,
+    MOBILITY_MODES,
+    MODELS,
+    RB_SHARING_RULES,
+    SCENARIOS,
+    SIZE_NORMALISATION,
+)
 
 
 @dataclass
@@ -41,7 +44,7 @@ class RunConfig:
     scenario: str = "freeway"  # paper §V-C; "parking-lot" is §V-B
     dataset: str = "fmnist"
     model: str = "mlp"  # MLP 784-64-64-10 (paper §V-A)
-    algorithm: str = "cvfl"
+    algorithm: str = "cvfl"  # "cvfl" | "vanilla" | a plug-in: "module:factory" or "path/to/file.py:factory"
     shift: bool = False  # concept shift: label swaps per vehicle group (paper §V-A)
     rounds: int = 50  # paper: 50 on the freeway, 30 in the parking lot
     vehicles: int = 30  # paper: K = 30
@@ -162,21 +165,21 @@ class Config:
 
     @property
     def clustering_active(self) -> bool:
-        """Return whether Step 5 runs: ``on``, or ``auto`` with concept shift."""
+        """Return whether Step 5 is asked for: ``on``, or ``auto`` with concept shift.
+
+        Whether an algorithm clusters at all is its own business (vanilla FL never does).
+        """
         mode = self.clustering.enabled
-        return self.run.algorithm == "cvfl" and (
-            mode == "on" or (mode == "auto" and self.run.shift)
-        )
+        return mode == "on" or (mode == "auto" and self.run.shift)
 
 
 _CHOICES = {
     ("run", "scenario"): SCENARIOS,
     ("run", "dataset"): DATASETS,
     ("run", "model"): MODELS,
-    ("run", "algorithm"): ALGORITHMS,
-    ("world", "mobility"): MOBILITY,
-    ("radio", "rb_sharing"): RB_SHARING,
-    ("cluster", "matching_solver"): ("exact", "ilp"),
+    ("world", "mobility"): MOBILITY_MODES,
+    ("radio", "rb_sharing"): RB_SHARING_RULES,
+    ("cluster", "matching_solver"): MATCHING_METHODS,
     ("clustering", "enabled"): CLUSTERING_MODES,
     ("clustering", "linkage"): LINKAGES,
     ("diversity", "size_normalisation"): SIZE_NORMALISATION,
@@ -298,6 +301,10 @@ def validate(config: Config) -> Config:
         if value < bound or (not inclusive and value == bound):
             relation = "≥" if inclusive else ">"
             raise ConfigError(f"{section_name}.{key} = {value!r} must be {relation} {bound}")
+    algorithm = config.run.algorithm
+    if algorithm not in ALGORITHMS and not _is_import_path(algorithm):
+        raise ConfigError(f"run.algorithm = {algorithm!r} is not one of: {', '.join(ALGORITHMS)}, "
+                          f"nor a plug-in 'module:factory' or 'path/to/file.py:factory'")
     if config.clustering.fraction > 1:
         raise ConfigError(f"clustering.fraction = {config.clustering.fraction} must be ≤ 1")
     if config.data.min_shards > config.data.max_shards:
@@ -307,6 +314,11 @@ def validate(config: Config) -> Config:
     if config.run.data_dir and not Path(config.run.data_dir).is_dir():
         raise ConfigError(f"data directory {config.run.data_dir!r} does not exist")
     return config
+
+
+def _is_import_path(value: str) -> bool:
+    target, _, attribute = value.rpartition(":")
+    return bool(target) and attribute.isidentifier()
 
 
 def loads_config(text: str, overrides: list[str] | None = None) -> Config:

@@ -8,7 +8,6 @@ with the attributes of :class:`Task`.
 
 from __future__ import annotations
 
-import importlib
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -18,6 +17,7 @@ from torch import nn
 from cvfl.common.config import Config
 from cvfl.common.errors import ConfigError
 from cvfl.common.models import build_model
+from cvfl.common.plugins import import_object
 
 
 @runtime_checkable
@@ -137,14 +137,7 @@ def load_task(config: Config) -> Task:
 
 
 def _import_task(path: str, config: Config) -> Task:
-    module_name, _, attribute = path.partition(":")
-    if not module_name or not attribute:
-        raise ConfigError(f"run.task = {path!r}: expected 'module:callable'")
-    try:
-        factory = getattr(importlib.import_module(module_name), attribute)
-    except (ImportError, AttributeError) as exc:
-        raise ConfigError(f"run.task = {path!r} cannot be imported: {exc}") from None
-    task = factory(config)
+    task = import_object(path, "run.task")(config)
     missing = [name for name in ("name", "num_classes", "train_labels", "test_labels", "build_model",
                                  "features", "train", "evaluate") if not hasattr(task, name)]
     if missing:

@@ -6,6 +6,7 @@ the engine and the agents only see numpy arrays and dataclasses.
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable, Iterable, Iterator
 
 import grpc
@@ -136,6 +137,17 @@ def read_update(
             raise Rejected(grpc.StatusCode.INVALID_ARGUMENT, f"update from vehicle {header.vehicle_id}: {exc}") from None
 
     return header, tensor
+
+
+def reported_losses(header: pb.UpdateHeader) -> dict[int, float]:
+    """Return {vehicle: training loss} an update header reports: its sender's and (heads) its members'."""
+    ids, losses = list(header.member_losses_ids), list(header.member_losses)
+    if len(ids) != len(losses) or len(set(ids)) != len(ids) or header.vehicle_id in ids:
+        raise Rejected(grpc.StatusCode.INVALID_ARGUMENT, "member losses need one loss per distinct member id")
+    values = [float(header.train_loss), *map(float, losses)]
+    if not all(math.isfinite(v) and v >= 0 for v in values):
+        raise Rejected(grpc.StatusCode.INVALID_ARGUMENT, "training losses must be finite and ≥ 0")
+    return dict(zip([int(header.vehicle_id), *map(int, ids)], values))
 
 
 # -- model parameters ---------------------------------------------------------------

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike
 
+from cvfl.common.choices import MOBILITY_MODES, SCENARIOS
 from cvfl.common.channel import (
     RadioParams,
     link_lifetime_s,
@@ -51,8 +52,6 @@ __all__ = [
     "v2v_links",
 ]
 
-SCENARIOS = ("freeway", "parking-lot")
-MOBILITY_MODES = ("resample", "continuous")
 
 # Purpose tags of the per-round generators; never renumber (it changes every run).
 _PURPOSE_PLACEMENT = 0

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import typer
 
-from cvfl import cli_options as opt
+from cvfl.common import cli_options as opt
 from cvfl.common.config import dumps_config
 from cvfl.common.errors import CvflError
 from cvfl.common.memory import memory_line
@@ -48,19 +48,24 @@ def serve(
     cfg = opt.resolve(config, set_, data_dir, scenario=scenario, dataset=dataset, model=model, algorithm=algorithm,
                       shift=shift, rounds=rounds, vehicles=vehicles, seed=seed, time_scale=time_scale)
     from cvfl.server.service import RemoteFleet, serve as start
-    from cvfl.simulation import build_engine, prepare_run, run_engine
+    from cvfl.server.runner import build_engine, prepare_run, run_engine
 
     setup = prepare_run(cfg)
-    fleet = RemoteFleet(dumps_config(cfg), len(setup.initial_params), setup.task.num_classes, cfg.run.vehicles,
-                        cfg.network.grace_s, cfg.network.max_message_bytes)
-    fleet.time_scale = cfg.network.time_scale
+    emit = _emitter(events)
+    fleet = RemoteFleet(
+        dumps_config(cfg), len(setup.initial_params), setup.task.num_classes, cfg.run.vehicles,
+        cfg.network.grace_s, cfg.network.max_message_bytes, time_scale=cfg.network.time_scale,
+        on_plan=lambda plan: emit(
+            {"event": "plan", "round": plan.round_index,
+             "vehicles": [[p.vehicle_id, p.role, p.head_id] for p in plan.vehicles]},
+            None),
+        on_join=lambda vehicle_id: emit({"event": "joined", "vehicle": vehicle_id}, None),
+    )
     try:
         server, port = start(fleet, listen, cfg.network.max_message_bytes)
     except (OSError, RuntimeError) as exc:
         raise CvflError(f"cannot listen on {listen}: {exc}") from None
     host = listen.rsplit(":", 1)[0]
-    emit = _emitter(events)
-    fleet.on_join = lambda vehicle_id: emit({"event": "joined", "vehicle": vehicle_id}, None)
     emit({"event": "listening", "address": f"{host}:{port}"}, f"cvfl-server listening on {host}:{port}; "
          f"waiting for {cfg.run.vehicles} vehicles")
     try:
@@ -68,10 +73,6 @@ def serve(
         if not joined:
             raise CvflError(f"no vehicle joined within network.join_timeout_s = {cfg.network.join_timeout_s} s")
         emit({"event": "started", "vehicles": len(joined)}, f"{len(joined)} vehicles connected; starting")
-        fleet.on_plan = lambda plan: emit(
-            {"event": "plan", "round": plan.round_index,
-             "vehicles": [[p.vehicle_id, p.role, p.head_id] for p in plan.vehicles]},
-            None)
         engine = build_engine(cfg, setup, fleet)
         history, summary = run_engine(engine, cfg, out, lambda m: emit(
             {"event": "round", "metrics": m},

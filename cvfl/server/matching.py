@@ -30,6 +30,9 @@ from scipy import sparse
 from scipy.optimize import linear_sum_assignment
 from scipy.sparse.csgraph import maximum_flow, min_weight_full_bipartite_matching
 
+from cvfl.common.checks import check_non_negative, check_scalar, non_negative_array
+from cvfl.common.choices import MATCHING_METHODS
+
 __all__ = [
     "MATCHING_METHODS",
     "MatchingSolverError",
@@ -38,8 +41,6 @@ __all__ = [
     "solve_b_matching",
 ]
 
-#: Accepted values of ``method``.
-MATCHING_METHODS: tuple[str, ...] = ("exact", "ilp")
 
 # Choice of the exact path, measured on this machine (2 cores; the crossover
 # study is in docs/decisions.md): with the smaller side as LAPJVsp's rows, the
@@ -102,22 +103,20 @@ def formation_weights(
     numpy.ndarray
         (M, H) float64 weights ≥ 0; 0 = the pair must not be matched.
     """
-    rate = _finite_non_negative("member_v2v_rate_bps", member_v2v_rate_bps, ndim=2)
+    rate = non_negative_array("member_v2v_rate_bps", member_v2v_rate_bps, ndim=2)
     n_members, n_heads = rate.shape
-    lifetime = _finite_non_negative("link_lifetime_s", link_lifetime_s, ndim=2, allow_inf=True)
-    member_train = _finite_non_negative("member_train_s", member_train_s, ndim=1)
-    head_train = _finite_non_negative("head_train_s", head_train_s, ndim=1)
+    lifetime = non_negative_array("link_lifetime_s", link_lifetime_s, ndim=2, allow_inf=True)
+    member_train = non_negative_array("member_train_s", member_train_s, ndim=1)
+    head_train = non_negative_array("head_train_s", head_train_s, ndim=1)
     _expect_shape("link_lifetime_s", lifetime, (n_members, n_heads))
     _expect_shape("member_train_s", member_train, (n_members,))
     _expect_shape("head_train_s", head_train, (n_heads,))
-    if not (np.isfinite(model_bits) and model_bits > 0):
-        raise ValueError(f"model_bits must be a finite number > 0, got {model_bits!r}")
-    if not (np.isfinite(delta_s) and delta_s >= 0):
-        raise ValueError(f"delta_s must be a finite number ≥ 0, got {delta_s!r}")
+    check_scalar("model_bits", model_bits, positive=True)
+    check_scalar("delta_s", delta_s, positive=False)
     if preference is None:
         relationship = np.ones((n_members, n_heads))
     else:
-        relationship = _finite_non_negative("preference", preference, ndim=2)
+        relationship = non_negative_array("preference", preference, ndim=2)
         _expect_shape("preference", relationship, (n_members, n_heads))
 
     with np.errstate(divide="ignore"):
@@ -417,7 +416,7 @@ def _edges(weights):
             csr = csr.copy()
             csr.sum_duplicates()  # also sorts the column indices
         data = np.asarray(csr.data, dtype=np.float64)
-        _check_weight_values(data)
+        check_non_negative("weights", data)
         rows = np.repeat(np.arange(csr.shape[0], dtype=np.int64), np.diff(csr.indptr))
         cols = csr.indices.astype(np.int64)
         positive = data > 0
@@ -425,21 +424,9 @@ def _edges(weights):
     dense = np.asarray(weights, dtype=np.float64)
     if dense.ndim != 2:
         raise ValueError(f"weights must be 2-D (members × heads), got shape {dense.shape}")
-    _check_weight_values(dense)
+    check_non_negative("weights", dense)
     rows, cols = np.nonzero(dense)  # row-major: sorted by (row, col)
     return rows.astype(np.int64), cols.astype(np.int64), dense[rows, cols], dense.shape
-
-
-def _check_weight_values(values: np.ndarray) -> None:
-    """Raise ValueError on NaN, infinite or negative weights."""
-    if values.size == 0:
-        return
-    if np.isnan(values).any():
-        raise ValueError("weights contain NaN")
-    if np.isinf(values).any():
-        raise ValueError("weights contain an infinite value")
-    if (values < 0).any():
-        raise ValueError(f"weights must be ≥ 0, got {values.min()!r}")
 
 
 def _capacities(capacity, n_heads: int) -> np.ndarray:
@@ -456,21 +443,6 @@ def _capacities(capacity, n_heads: int) -> np.ndarray:
     array = array.astype(np.int64)
     if (array < 0).any():
         raise ValueError(f"capacity must be ≥ 0, got {array.min()!r}")
-    return array
-
-
-def _finite_non_negative(name, values, *, ndim, allow_inf=False) -> np.ndarray:
-    """Return ``values`` as float64 with ``ndim`` dimensions, checked ≥ 0 and not NaN."""
-    array = np.asarray(values, dtype=np.float64)
-    if array.ndim != ndim:
-        raise ValueError(f"{name} must have {ndim} dimension(s), got shape {array.shape}")
-    if array.size:
-        if np.isnan(array).any():
-            raise ValueError(f"{name} contains NaN")
-        if not allow_inf and np.isinf(array).any():
-            raise ValueError(f"{name} contains an infinite value")
-        if (array < 0).any():
-            raise ValueError(f"{name} must be ≥ 0, got {array.min()!r}")
     return array
 
 

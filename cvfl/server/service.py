@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 import grpc
@@ -27,16 +27,17 @@ from cvfl.common.wire import (
     client_stream,
     parse,
     read_update,
+    reported_losses,
     server_stream,
     tensor_chunks,
     unary,
 )
-from cvfl.server.engine import Feedback, Received, RoundOutcome, RoundPlan, VehiclePlan
-from cvfl.server.timeline import on_time
+from cvfl.rounds.messages import UPLOADING_ROLES, Feedback, RoundOutcome, RoundPlan, Upload, VehiclePlan, uploaders
+from cvfl.rounds.settlement import settle
+from cvfl.rounds.timeline import on_time
 from cvfl.v1 import cvfl_pb2 as pb
 
 log = logging.getLogger("cvfl.server")
-UPLOADING_ROLES = ("head", "direct", "raw")
 
 
 @dataclass
@@ -54,7 +55,9 @@ class RemoteFleet:
     """The engine's Fleet over gRPC: the MEC service and the waits of each round."""
 
     def __init__(self, config_toml: str, num_parameters: int, num_classes: int, vehicles: int,
-                 grace_s: float, max_message_bytes: int) -> None:
+                 grace_s: float, max_message_bytes: int, time_scale: float = 0.0,
+                 on_plan: Callable[[RoundPlan], None] | None = None,
+                 on_join: Callable[[int], None] | None = None) -> None:
         self.config_toml = config_toml
         self.num_parameters = num_parameters
         self.num_classes = num_classes
@@ -69,12 +72,10 @@ class RemoteFleet:
         self.feedbacks: dict[int, Feedback] = {}
         self.samples: dict[int, int] = {}  # from Step 1, used to check head sample totals
         self.plans: dict[int, VehiclePlan] = {}
-        self.received: dict[int, Received] = {}
-        self.refused: set[int] = set()
-        self.losses: dict[int, float] = {}
-        self.time_scale = 0.0  # network.time_scale: vehicles wait the emulated durations × this
-        self.on_plan = None  # optional callback(RoundPlan) before a round's instructions go out
-        self.on_join = None  # optional callback(vehicle_id) once a (re)joined vehicle subscribes
+        self.uploads: dict[int, Upload] = {}  # this round's uploads, on time or not, by sender
+        self.time_scale = time_scale  # network.time_scale: vehicles wait the emulated durations × this
+        self.on_plan = on_plan  # called with each RoundPlan before its instructions go out
+        self.on_join = on_join  # called with the id of each vehicle that (re)subscribes
 
     # -- gRPC -----------------------------------------------------------------
 
@@ -208,27 +209,29 @@ class RemoteFleet:
                 hint = ": members send their update to their cluster-head's V2V service" if role == "member" else ""
                 raise Rejected(grpc.StatusCode.FAILED_PRECONDITION,
                                f"vehicle {sender} has no upload to the MEC in round {header.round} (role: {role}){hint}")
-            if sender in self.received or sender in self.refused:
+            if sender in self.uploads:
                 raise Rejected(grpc.StatusCode.ALREADY_EXISTS, f"vehicle {sender} already uploaded in round {header.round}")
             if header.model_version != plan.model_version:
                 raise Rejected(grpc.StatusCode.INVALID_ARGUMENT,
                                f"vehicle {sender} was planned to train model version {plan.model_version}, sent {header.model_version}")
             contributors = tuple(header.contributors)
             self._check_contributors(plan, contributors, header.num_samples)
+            losses = reported_losses(header)
+            if not set(losses) <= {sender, *plan.members}:
+                raise Rejected(grpc.StatusCode.INVALID_ARGUMENT,
+                               f"member losses name vehicles outside the cluster of {sender}")
         delta = read_tensor()  # outside the lock: the data may be large
         with self._cond:
-            if sender in self.received or sender in self.refused or self.plans.get(sender) is not plan:
+            if sender in self.uploads or self.plans.get(sender) is not plan:
                 raise Rejected(grpc.StatusCode.ALREADY_EXISTS, f"vehicle {sender} already uploaded in round {header.round}")
+            # kept even when late: settle() refuses it, and its losses still count (its vehicles trained)
+            self.uploads[sender] = Upload(sender, Update(delta, int(header.num_samples), plan.model_version),
+                                          contributors, losses)
+            self._cond.notify_all()
             if not on_time(plan.arrival_s, plan.deadline_s):
-                self.refused.add(sender)
-                self._cond.notify_all()
                 raise Rejected(grpc.StatusCode.DEADLINE_EXCEEDED,
                                f"deadline missed: vehicle {sender}'s upload arrives at emulated {plan.arrival_s:.3f} s, "
                                f"after its deadline {plan.deadline_s:.3f} s")
-            self.received[sender] = Received(sender, Update(delta, int(header.num_samples), plan.model_version), contributors)
-            self.losses[sender] = float(header.train_loss)
-            self.losses.update(zip(header.member_losses_ids, header.member_losses))
-            self._cond.notify_all()
         return pb.Ack(detail=f"update of {len(contributors)} vehicle(s) received")
 
     def _check_contributors(self, plan: VehiclePlan, contributors: tuple[int, ...], num_samples: int) -> None:
@@ -273,8 +276,8 @@ class RemoteFleet:
         with self._cond:
             self.round, self.phase = plan.round_index, "train"
             self.versions = [np.asarray(v, dtype=np.float32) for v in versions]
-            self.plans = {p.vehicle_id: p for p in plan.vehicles}
-            self.received, self.refused, self.losses = {}, set(), {}
+            self.plans = plan.by_id()
+            self.uploads = {}
 
     def execute(self, plan: RoundPlan, versions: Sequence[np.ndarray]) -> RoundOutcome:
         if self.on_plan is not None:
@@ -286,20 +289,17 @@ class RemoteFleet:
                 if link is not None and link.connected:
                     link.instructions.put(pb.Instruction(kind=pb.Instruction.TRAIN, round=plan.round_index,
                                                          plan=self._plan_message(p)))
-            uploaders = [p.vehicle_id for p in plan.vehicles if p.role in UPLOADING_ROLES]
+            senders = uploaders(plan)
 
             def done() -> bool:
-                return all(k in self.received or k in self.refused or not self._is_connected(k) for k in uploaders)
+                return all(p.vehicle_id in self.uploads or not self._is_connected(p.vehicle_id) for p in senders)
 
             # The round's emulated timeline (scaled, when processes wait it) plus the grace.
-            ends = [min(p.arrival_s, p.deadline_s) for p in plan.vehicles if p.role in UPLOADING_ROLES]
+            ends = [min(p.arrival_s, p.deadline_s) for p in senders]
             emulated_s = max((e for e in ends if np.isfinite(e)), default=0.0)
             self._cond.wait_for(done, timeout=self.time_scale * emulated_s + self.grace_s)
             self.phase = "idle"
-            received = [self.received[k] for k in sorted(self.received)]
-            delivered = {c for r in received for c in r.contributors}
-            lost = sorted(p.vehicle_id for p in plan.vehicles if p.vehicle_id not in delivered)
-            return RoundOutcome(received=received, lost=lost, train_loss=dict(self.losses))
+            return settle(plan, self.uploads)
 
     def _is_connected(self, vehicle_id: int) -> bool:
         link = self.links.get(vehicle_id)

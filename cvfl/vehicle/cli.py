@@ -14,7 +14,7 @@ from typing import Optional
 import grpc
 import typer
 
-from cvfl import cli_options as opt
+from cvfl.common import cli_options as opt
 from cvfl.common.errors import CvflError
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False,

@@ -16,12 +16,12 @@ import grpc
 import numpy as np
 import torch
 
-from cvfl.common.aggregation import fedavg
-from cvfl.common.config import loads_config
+from cvfl.common.config import Config, loads_config
 from cvfl.common.memory import memory_line
 from cvfl.common.population import make_population
 from cvfl.common.task import load_task
 from cvfl.common.wire import PROTOCOL_VERSION, channel_options, read_tensor, update_chunks
+from cvfl.rounds.algorithm import load_algorithm
 from cvfl.v1 import cvfl_pb2 as pb
 from cvfl.v1 import cvfl_pb2_grpc as rpc
 from cvfl.vehicle.agent import VehicleAgent
@@ -31,7 +31,7 @@ log = logging.getLogger("cvfl.vehicle")
 
 
 class VehicleProcess:
-    """One vehicle agent connected to a MEC server."""
+    """One vehicle process: serve V2V, join the MEC, then follow its instructions as a :class:`VehicleSession`."""
 
     def __init__(self, server: str, vehicle_id: int, v2v_listen: str, v2v_advertise: str | None = None,
                  data_dir: str | None = None, join_timeout_s: float = 300.0) -> None:
@@ -46,49 +46,64 @@ class VehicleProcess:
         """Serve until the server says SHUTDOWN or goes away."""
         max_bytes = 4 * 1024 * 1024
         channel = grpc.insecure_channel(self.server_address, options=channel_options(max_bytes))
-        self.mec = rpc.MecStub(channel)
-        # The V2V service must be up before joining: its address is announced at join.
-        head = HeadService(self.vehicle_id, 0, max_bytes, plan_wait_s=10.0)
-        v2v = grpc.server(ThreadPoolExecutor(max_workers=8), handlers=head.handlers(), options=channel_options(max_bytes))
-        port = v2v.add_insecure_port(self.v2v_listen)
-        v2v.start()
-        host = self.v2v_listen.rsplit(":", 1)[0]
-        address = self.v2v_advertise or f"{host}:{port}"
-        reply = self.mec.Join(pb.JoinRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id,
-                                             v2v_address=address), wait_for_ready=True, timeout=self.join_timeout_s)
-        self.vehicle_id = head.vehicle_id = reply.vehicle_id  # the server assigns it when we asked with −1
-        # Where the data set lies is this host's business, not the server's: its own --data-dir or the default lookup.
-        config = loads_config(reply.config_toml, [f"run.data_dir={json.dumps(self.data_dir or '')}"])
+        mec = rpc.MecStub(channel)
+        # The V2V port is bound before joining (its address is announced at join) and serves once we know who we are.
+        v2v = grpc.server(ThreadPoolExecutor(max_workers=8), options=channel_options(max_bytes))
+        try:
+            port = v2v.add_insecure_port(self.v2v_listen)
+            host = self.v2v_listen.rsplit(":", 1)[0]
+            address = self.v2v_advertise or f"{host}:{port}"
+            reply = mec.Join(pb.JoinRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id,
+                                            v2v_address=address), wait_for_ready=True, timeout=self.join_timeout_s)
+            vehicle_id = reply.vehicle_id  # the server assigns it when we asked with −1
+            # Where the data set lies is this host's business, not the server's: its own --data-dir or the default lookup.
+            config = loads_config(reply.config_toml, [f"run.data_dir={json.dumps(self.data_dir or '')}"])
+            num_parameters = int(reply.num_parameters)
+            head = HeadService(vehicle_id, num_parameters, max_bytes, plan_wait_s=config.network.grace_s / 2)
+            v2v.add_generic_rpc_handlers(head.handlers())
+            v2v.start()
+            session = VehicleSession(vehicle_id, config, mec, head, num_parameters)
+            log.info("vehicle %d joined, V2V at %s, %d samples", vehicle_id, address, session.agent.num_samples)
+            session.follow()
+        finally:
+            v2v.stop(grace=1.0)
+            channel.close()
+            log.warning(memory_line(f"vehicle {self.vehicle_id}"))
+
+
+class VehicleSession:
+    """A joined vehicle: its agent, its head service and the instructions it follows."""
+
+    def __init__(self, vehicle_id: int, config: Config, mec: rpc.MecStub, head: HeadService,
+                 num_parameters: int) -> None:
+        self.vehicle_id = vehicle_id
+        self.mec = mec
+        self.head = head
+        self.num_parameters = num_parameters
+        self.grace_s = config.network.grace_s
+        self.time_scale = config.network.time_scale
         torch.set_num_threads(config.training.threads)
+        self.algorithm = load_algorithm(config)  # its head tier is what this vehicle runs as cluster-head
         task = load_task(config)
-        data = make_population(config, task).vehicles[self.vehicle_id]
+        data = make_population(config, task).vehicles[vehicle_id]
         self.agent = VehicleAgent(data, task, config.training, config.run.seed)
         if hasattr(task, "release"):
             task.release()  # the agent holds its own samples; the whole data set need not stay in memory
         self.model = task.build_model()
         # torch loads its compiler stack when the first optimizer is built (~1 s): do it now, not in round 1
         torch.optim.SGD(self.model.parameters(), lr=0.1)
-        self.num_parameters = int(reply.num_parameters)
-        head.num_parameters = self.num_parameters
-        head.plan_wait_s = config.network.grace_s / 2
-        self.head = head
-        self.grace_s = config.network.grace_s
-        self.time_scale = config.network.time_scale
-        log.info("vehicle %d joined, V2V at %s, %d samples", self.vehicle_id, address, data.num_samples)
-        try:
-            stream = self.mec.Subscribe(pb.SubscribeRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id))
-            for instruction in stream:
-                if instruction.kind == pb.Instruction.EVALUATE:
-                    self._evaluate(instruction)
-                elif instruction.kind == pb.Instruction.TRAIN:
-                    self._train(instruction)
-                elif instruction.kind == pb.Instruction.SHUTDOWN:
-                    log.info("vehicle %d: shutdown", self.vehicle_id)
-                    break
-        finally:
-            v2v.stop(grace=1.0)
-            channel.close()
-            log.warning(memory_line(f"vehicle {self.vehicle_id}"))
+
+    def follow(self) -> None:
+        """Follow the server's instruction stream until SHUTDOWN or its end."""
+        stream = self.mec.Subscribe(pb.SubscribeRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id))
+        for instruction in stream:
+            if instruction.kind == pb.Instruction.EVALUATE:
+                self._evaluate(instruction)
+            elif instruction.kind == pb.Instruction.TRAIN:
+                self._train(instruction)
+            elif instruction.kind == pb.Instruction.SHUTDOWN:
+                log.info("vehicle %d: shutdown", self.vehicle_id)
+                break
 
     def _fetch(self, round_index: int, version: int) -> np.ndarray:
         chunks = self.mec.FetchModel(pb.FetchModelRequest(protocol_version=PROTOCOL_VERSION, round=round_index,
@@ -125,12 +140,12 @@ class VehicleProcess:
             return
         if plan.role == "head":
             collect_wait_s = max(0.0, start + self.time_scale * plan.collect_deadline_s - time.monotonic())
-            accepted = self.head.collect(collect_wait_s + plan.member_wait_s)
+            accepted, losses = self.head.collect(collect_wait_s + plan.member_wait_s)
             members = sorted(accepted)
-            update = fedavg([update] + [accepted[m][0] for m in members])
+            update = self.algorithm.aggregate_head([update] + [accepted[m] for m in members])
             header.num_samples = update.num_samples
-            header.member_losses_ids.extend(members)
-            header.member_losses.extend(accepted[m][1] for m in members)
+            header.member_losses_ids.extend(sorted(losses))  # refused members trained too: train_loss counts them
+            header.member_losses.extend(losses[m] for m in sorted(losses))
             header.contributors.extend([self.vehicle_id, *members])
         else:
             header.contributors.append(self.vehicle_id)

@@ -14,8 +14,8 @@ import threading
 import grpc
 
 from cvfl.common.aggregation import Update
-from cvfl.common.wire import Rejected, check_protocol, client_stream, read_update
-from cvfl.server.timeline import on_time
+from cvfl.common.wire import Rejected, check_protocol, client_stream, read_update, reported_losses
+from cvfl.rounds.timeline import on_time
 from cvfl.v1 import cvfl_pb2 as pb
 
 log = logging.getLogger("cvfl.v2v")
@@ -33,7 +33,8 @@ class HeadService:
         self.round = 0
         self.model_version = -1
         self.slots: dict[int, pb.MemberSlot] = {}
-        self.accepted: dict[int, tuple[Update, float]] = {}
+        self.accepted: dict[int, Update] = {}
+        self.losses: dict[int, float] = {}  # every member whose update arrived, accepted or too late
         self.resolved: set[int] = set()
         self.open = False
 
@@ -47,21 +48,22 @@ class HeadService:
             is_head = plan is not None and plan.role == "head"
             self.model_version = plan.model_version if is_head else -1
             self.slots = {m.vehicle_id: m for m in plan.members} if is_head else {}
-            self.accepted, self.resolved = {}, set()
+            self.accepted, self.losses, self.resolved = {}, {}, set()
             self.open = is_head
             self._cond.notify_all()
 
-    def collect(self, timeout_s: float) -> dict[int, tuple[Update, float]]:
-        """Return the accepted members' (update, loss) once all are resolved or the wait ends."""
+    def collect(self, timeout_s: float) -> tuple[dict[int, Update], dict[int, float]]:
+        """Return the accepted members' updates and every arrived member's loss, once all are resolved or the wait ends."""
         with self._cond:
             self._cond.wait_for(lambda: self.resolved >= set(self.slots), timeout=timeout_s)
             self.open = False  # later submissions are refused: the aggregate is being made
-            return dict(self.accepted)
+            return dict(self.accepted), dict(self.losses)
 
     def _submit(self, raw_iterator, context) -> pb.Ack:
         header, read_tensor = read_update(raw_iterator, self.num_parameters, self.max_bytes)
         sender = header.vehicle_id
         check_protocol(header.protocol_version, f"vehicle {sender}")
+        loss = reported_losses(header)[sender]
         with self._cond:
             # The member may be faster than this head's instruction stream: wait briefly for the plan.
             self._cond.wait_for(lambda: self.round >= header.round, timeout=self.plan_wait_s)
@@ -70,12 +72,13 @@ class HeadService:
         with self._cond:
             self._check(header)
             self.resolved.add(sender)
+            self.losses[sender] = loss
             self._cond.notify_all()
             if not on_time(slot.arrival_s, slot.deadline_s):
                 raise Rejected(grpc.StatusCode.DEADLINE_EXCEEDED,
                                f"deadline missed: vehicle {sender}'s update reaches head {self.vehicle_id} at emulated "
                                f"{slot.arrival_s:.3f} s, after its deadline {slot.deadline_s:.3f} s (link lifetime / δ)")
-            self.accepted[sender] = (Update(delta, int(header.num_samples), self.model_version), float(header.train_loss))
+            self.accepted[sender] = Update(delta, int(header.num_samples), self.model_version)
         return pb.Ack(detail=f"accepted by head {self.vehicle_id}")
 
     def _check(self, header: pb.UpdateHeader) -> pb.MemberSlot:

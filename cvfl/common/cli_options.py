@@ -8,13 +8,15 @@ from typing import Annotated, Optional
 
 import typer
 
-from cvfl.common.config import ALGORITHMS, DATASETS, MODELS, SCENARIOS, Config, load_config
+from cvfl.common.choices import ALGORITHMS, DATASETS, MODELS, SCENARIOS
+from cvfl.common.config import Config, load_config
 from cvfl.common.errors import CvflError
 
 Scenario = Annotated[Optional[str], typer.Option(help=f"World: {' | '.join(SCENARIOS)} Default: freeway.")]
 Dataset = Annotated[Optional[str], typer.Option(help=f"Data set: {' | '.join(DATASETS)} Default: fmnist.")]
 Model = Annotated[Optional[str], typer.Option(help=f"Model: {' | '.join(MODELS)} Default: mlp.")]
-Algorithm = Annotated[Optional[str], typer.Option(help=f"{' | '.join(ALGORITHMS)} Default: cvfl.")]
+Algorithm = Annotated[Optional[str], typer.Option(
+    help=f"{' | '.join(ALGORITHMS)}, or a plug-in 'module:factory' / 'path/to/file.py:factory' Default: cvfl.")]
 Shift = Annotated[Optional[bool], typer.Option("--shift/--no-shift", help="Concept shift (label swaps per group).")]
 Rounds = Annotated[Optional[int], typer.Option(help="Communication rounds Default: 50..")]
 Vehicles = Annotated[Optional[int], typer.Option(help="Number of vehicles K Default: 30..")]

@@ -18,6 +18,16 @@ def on_time(arrival_s: float, deadline_s: float) -> bool:
     return bool(arrival_s <= deadline_s + _TOLERANCE_S)
 
 
+def capped_deadline_s(standing_time_s: np.ndarray, round_deadline_s: float | None) -> np.ndarray:
+    """Return each vehicle's V2I deadline: its standing time T_k, capped by the round deadline if any."""
+    standing = np.asarray(standing_time_s, dtype=np.float64)
+    if round_deadline_s is None:
+        return standing
+    if np.isnan(round_deadline_s) or round_deadline_s < 0:
+        raise ValueError(f"round_deadline_s must be ≥ 0, got {round_deadline_s!r}")
+    return np.minimum(standing, float(round_deadline_s))
+
+
 def transfer_s(model_bits: float, rate_bps: float | np.ndarray) -> float | np.ndarray:
     """Return the time to send ``model_bits`` at ``rate_bps`` (inf for a zero rate)."""
     rate = np.asarray(rate_bps, dtype=np.float64)

@@ -1,0 +1,245 @@
+"""Running run specs: resumably, each failure isolated, over a pool of worker processes.
+
+A run whose ``summary.json`` exists for the same configuration is skipped; any
+other run (new, half-written, or finished with a different configuration) is
+(re)done. ``OUT/runs-log.jsonl`` records each invocation's wall and CPU time.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import multiprocessing
+import os
+import resource
+import shutil
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from cvfl.common.config import load_config
+from cvfl.common.errors import ConfigError
+from cvfl.experiments.expansion import RunSpec
+
+
+def run_status(run: RunSpec) -> str:
+    """Return ``"done"`` (finished with this configuration), ``"stale"`` (finished with another) or ``"todo"``."""
+    summary = run.out_dir / "summary.json"
+    try:
+        json.loads(summary.read_text())
+    except (OSError, ValueError):
+        return "todo"
+    try:
+        if run.kind == "matching-bench":
+            same = json.loads((run.out_dir / "params.json").read_text()) == json.loads(json.dumps(run.bench_params()))
+        else:
+            same = load_config(run.out_dir / "config.toml") == run.config()
+    except (OSError, ValueError, ConfigError):
+        same = False
+    return "done" if same else "stale"
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """How one run ended: ``ok`` or ``failed`` (with the error and where its details are)."""
+
+    run: RunSpec
+    status: str
+    seconds: float
+    error: str = ""
+    summary: dict[str, Any] = field(default_factory=dict)
+
+
+def _write_error(run: RunSpec, text: str) -> None:
+    try:
+        run.out_dir.mkdir(parents=True, exist_ok=True)
+        (run.out_dir / "error.txt").write_text(text)
+    except OSError:
+        pass
+
+
+def execute_run(run: RunSpec) -> RunOutcome:
+    """Return the outcome of running ``run`` into its directory (cleared first); never raises."""
+    started = time.perf_counter()
+    try:
+        if run.out_dir.exists():
+            shutil.rmtree(run.out_dir)
+        run.out_dir.mkdir(parents=True)
+        if run.kind == "matching-bench":
+            summary = _execute_bench(run)
+        else:
+            from cvfl.simulation import run_simulation
+
+            _, summary = run_simulation(run.config(), run.out_dir)
+    except Exception as exc:  # noqa: BLE001 - one failed run must not stop the others
+        error = f"{type(exc).__name__}: {exc}"
+        _write_error(run, f"{run.label}\n{error}\n\noverrides:\n" + "\n".join(run.overrides or
+                          [f"{k}={v}" for k, v in run.bench]) + "\n\n" + traceback.format_exc())
+        return RunOutcome(run, "failed", time.perf_counter() - started, error)
+    return RunOutcome(run, "ok", time.perf_counter() - started, summary=summary)
+
+
+def _execute_bench(run: RunSpec) -> dict[str, Any]:
+    from cvfl.bench.matching import run_matching_bench
+
+    params = run.bench_params()
+    (run.out_dir / "params.json").write_text(json.dumps(params, indent=2) + "\n")
+    started = time.perf_counter()
+    rows = run_matching_bench(**params)
+    (run.out_dir / "rows.json").write_text(json.dumps(rows, indent=1) + "\n")
+    summary = {
+        "kind": "matching-bench",
+        "rows": len(rows),
+        "all_agree": all(r.get("agree") is not False for r in rows),
+        "wall_seconds": time.perf_counter() - started,
+    }
+    (run.out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _init_worker() -> None:
+    """Make a worker process use one CPU thread (J workers share J cores)."""
+    os.environ["OMP_NUM_THREADS"] = "1"
+    os.environ["MKL_NUM_THREADS"] = "1"
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _cost(run: RunSpec) -> float:
+    """Return a rough relative cost, to start the longest runs first."""
+    if run.kind == "matching-bench":
+        return 1e6
+    config = run.config()
+    return config.run.rounds * config.run.vehicles * (8.0 if config.run.model == "cnn" else 1.0)
+
+
+@dataclass
+class RunnerReport:
+    """What an invocation did: runs finished, skipped as done, redone as stale, failed."""
+
+    ran: list[RunOutcome] = field(default_factory=list)
+    already_done: list[RunSpec] = field(default_factory=list)
+    stale: list[RunSpec] = field(default_factory=list)
+    wall_seconds: float = 0.0
+    cpu_seconds: float = 0.0  # this process and its worker processes, user + system
+
+    @property
+    def failed(self) -> list[RunOutcome]:
+        return [o for o in self.ran if o.status != "ok"]
+
+
+def run_experiments(
+    runs: Sequence[RunSpec],
+    jobs: int = 1,
+    on_start: Callable[[int], None] | None = None,
+    on_done: Callable[[RunOutcome], None] | None = None,
+) -> RunnerReport:
+    """Run every run not yet done, over ``jobs`` worker processes; return what happened.
+
+    Parameters
+    ----------
+    runs
+        From :func:`cvfl.experiments.expand`.
+    jobs
+        Worker processes (``spawn``ed, one torch thread each); 1 runs in this process.
+    on_start
+        Called once with the number of runs that will execute.
+    on_done
+        Called after each run with its outcome (in completion order).
+
+    A run that raises is recorded as failed (its traceback in ``error.txt`` of
+    its directory) and the others go on; a crashed worker fails its pending runs.
+    """
+    if jobs < 1:
+        raise ConfigError(f"--jobs must be ≥ 1, got {jobs}")
+    started = time.perf_counter()
+    cpu_started = _cpu_seconds()
+    report = RunnerReport()
+    todo = []
+    for run in runs:
+        status = run_status(run)
+        if status == "done":
+            report.already_done.append(run)
+        else:
+            if status == "stale":
+                report.stale.append(run)
+            todo.append(run)
+    todo.sort(key=_cost, reverse=True)
+    if on_start is not None:
+        on_start(len(todo))
+
+    def finish(outcome: RunOutcome) -> None:
+        report.ran.append(outcome)
+        if on_done is not None:
+            on_done(outcome)
+
+    if jobs == 1 or len(todo) <= 1:
+        if todo:
+            _init_torch_threads()
+        for run in todo:
+            finish(execute_run(run))
+    else:
+        _run_pool(todo, jobs, finish)
+    report.wall_seconds = time.perf_counter() - started
+    report.cpu_seconds = _cpu_seconds() - cpu_started
+    return report
+
+
+def _cpu_seconds() -> float:
+    """Return the CPU time (user + system) of this process and its finished children."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
+def _init_torch_threads() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _run_pool(todo: Sequence[RunSpec], jobs: int, finish: Callable[[RunOutcome], None]) -> None:
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=context, initializer=_init_worker) as pool:
+        pending: dict[Future, RunSpec] = {pool.submit(execute_run, run): run for run in todo}
+        try:
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for future in done:
+                    run = pending.pop(future)
+                    try:
+                        finish(future.result())
+                    except BrokenProcessPool as exc:
+                        message = f"worker process died: {exc or 'killed (out of memory?)'}"
+                        _write_error(run, f"{run.label}\n{message}\n")
+                        finish(RunOutcome(run, "failed", 0.0, message))
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+
+
+def log_invocation(out: str | Path, command: str, report: RunnerReport, experiments: Sequence[str], seeds: Sequence[int], jobs: int) -> None:
+    """Append one line about this invocation to ``out/runs-log.jsonl``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    line = {
+        "finished": _dt.datetime.now().isoformat(timespec="seconds"),
+        "command": command,
+        "experiments": list(experiments),
+        "seeds": list(seeds),
+        "jobs": jobs,
+        "wall_seconds": round(report.wall_seconds, 1),
+        "cpu_seconds": round(report.cpu_seconds, 1),
+        "ran": len(report.ran),
+        "already_done": len(report.already_done),
+        "stale_redone": len(report.stale),
+        "failed": len(report.failed),
+        "cpu_count": os.cpu_count(),
+    }
+    with open(out / "runs-log.jsonl", "a") as log:
+        log.write(json.dumps(line) + "\n")

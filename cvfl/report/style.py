@@ -1,0 +1,55 @@
+"""How the report names and draws things: methods' names and colours, figure legends and titles, markdown tables."""
+
+from __future__ import annotations
+
+import textwrap
+import zlib
+from collections.abc import Sequence
+from typing import Any
+
+from matplotlib.figure import Figure
+
+#: Display name of each algorithm (its run directory name otherwise).
+ALGORITHM_NAMES = {"cvfl": "CVFL", "vanilla": "vanilla FL", "random-heads": "random heads"}
+#: Colour of each algorithm's lines; CVFL's lines take :data:`CVFL_SHADES` instead, one per variant.
+ALGORITHM_COLORS = {"cvfl": "tab:blue", "vanilla": "tab:orange", "random-heads": "tab:green"}
+#: CVFL's colours, one per CVFL variant in a panel (those another method in the panel uses are skipped).
+CVFL_SHADES = ("tab:blue", "tab:green", "tab:purple", "tab:red", "tab:cyan")
+#: Colours of algorithms without an entry in ALGORITHM_COLORS (a plug-in's), picked by name.
+OTHER_COLORS = ("tab:brown", "tab:pink", "tab:olive")
+
+ROUND_LABEL = "communication round"
+
+
+def algorithm_name(algorithm: str) -> str:
+    """Return the display name of ``algorithm``."""
+    return ALGORITHM_NAMES.get(algorithm, algorithm)
+
+
+def algorithm_color(algorithm: str) -> str:
+    """Return the colour of a method's lines; the same name gets the same colour in every figure."""
+    if algorithm in ALGORITHM_COLORS:
+        return ALGORITHM_COLORS[algorithm]
+    return OTHER_COLORS[zlib.crc32(algorithm.encode()) % len(OTHER_COLORS)]
+
+
+def figure_legend(figure: Figure, axes: Sequence, loc: str = "outside lower center") -> None:
+    """Add one legend for the whole figure, each label once (panels repeat the methods)."""
+    entries: dict[str, Any] = {}
+    for ax in axes:
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            entries.setdefault(label, handle)
+    columns = 1 if "right" in loc else min(3, len(entries))
+    figure.legend(list(entries.values()), list(entries), loc=loc, ncols=columns, fontsize="small")
+
+
+def suptitle(figure: Figure, text: str, width_in: float) -> None:
+    """Set the figure's title, wrapped to the figure's width."""
+    figure.suptitle(textwrap.fill(text, width=max(40, int(width_in * 12))))
+
+
+def markdown(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    """Return a markdown table; a ``|`` inside a cell is escaped."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(str(c).replace("|", "\\|") for c in row) + " |" for row in rows]
+    return "\n".join(lines)

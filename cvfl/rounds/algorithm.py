@@ -1,0 +1,99 @@
+"""The algorithm seam: what an FL algorithm decides in a round, with its state explicit.
+
+An :class:`Algorithm` plans a round from the world's state and the Step 1
+feedback (Steps 2–3, or Step 5's raw round), aggregates at the cluster-head
+(first tier) and at the MEC (second tier), and decides when to cluster. Its state
+is a frozen dataclass passed in and returned, never kept on the object, so the
+round engine can checkpoint and compare it. The engine owns the loop (world,
+training-time jitter, ages, metrics) and never asks which algorithm it runs.
+
+Built in: ``cvfl`` (:mod:`cvfl.server.algorithms.cvfl`, the paper) and
+``vanilla`` (:mod:`cvfl.server.algorithms.vanilla`, the baseline). Anything else
+in ``run.algorithm`` is an import path to a factory ``make(config) -> Algorithm``
+(see ``examples/random_heads.py`` and ``docs/algorithms.md``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from cvfl.common.aggregation import Update
+from cvfl.common.config import Config
+from cvfl.common.errors import ConfigError
+from cvfl.common.plugins import import_object
+from cvfl.common.world import RoundState
+from cvfl.rounds.messages import Feedback, PlanInfo, RoundOutcome, RoundPlan
+
+BUILT_IN = {
+    "cvfl": "cvfl.server.algorithms.cvfl:Cvfl",
+    "vanilla": "cvfl.server.algorithms.vanilla:Vanilla",
+}
+
+
+@dataclass(frozen=True)
+class AlgorithmState:
+    """The server's model versions; algorithms extend it with what else they carry."""
+
+    versions: tuple[np.ndarray, ...]
+
+
+@dataclass(frozen=True)
+class RoundContext:
+    """What the engine knows when a round is planned. Arrays are aligned with ``ids``.
+
+    ``estimate_s`` is what the vehicles reported (decisions use it);
+    ``actual_s`` is how long training really takes this round, known to the
+    emulated timeline only (arrival times use it, decisions must not).
+    """
+
+    round_index: int
+    config: Config
+    world: RoundState  # the whole fleet's state; index it with ``ids``
+    ids: np.ndarray  # (n,) vehicles that answered Step 1, ascending
+    feedback: tuple[Feedback, ...]
+    estimate_s: np.ndarray
+    actual_s: np.ndarray
+    deadline_s: np.ndarray  # V2I deadline: standing time, capped by radio.round_deadline_s
+    age_rounds: np.ndarray  # rounds since each vehicle last took part
+    model_bits: int
+
+
+@runtime_checkable
+class Algorithm(Protocol):
+    """An FL algorithm over the CVFL process; see the module docstring."""
+
+    name: str  # written to every round's metrics
+
+    def init(self, initial_params: np.ndarray) -> AlgorithmState:
+        """Return the state before round 1."""
+
+    def plan(self, state: AlgorithmState, context: RoundContext) -> tuple[RoundPlan, PlanInfo]:
+        """Return every available vehicle's plan for this round and what the planning cost."""
+
+    def aggregate_head(self, updates: Sequence[Update]) -> Update:
+        """Return a cluster-head's upload from its own update (first) and its accepted members'."""
+
+    def aggregate(self, state: AlgorithmState, info: PlanInfo, outcome: RoundOutcome) -> AlgorithmState:
+        """Return the state after the MEC aggregated what the round delivered."""
+
+    def observe(self, state: AlgorithmState, local_accuracy_mean: float) -> AlgorithmState:
+        """Return the state after seeing the round's mean local accuracy (e.g. a clustering trigger)."""
+
+
+def load_algorithm(config: Config) -> Algorithm:
+    """Return the algorithm ``run.algorithm`` names: built in, or a plug-in's factory called with ``config``."""
+    path = BUILT_IN.get(config.run.algorithm, config.run.algorithm)
+    factory = import_object(path, "run.algorithm")
+    try:
+        algorithm = factory(config)
+    except Exception as exc:  # a user's factory: say which one failed and how, in one line
+        raise ConfigError(f"run.algorithm = {config.run.algorithm!r}: the factory failed: "
+                          f"{type(exc).__name__}: {exc}") from exc
+    missing = [m for m in ("name", "init", "plan", "aggregate_head", "aggregate", "observe") if not hasattr(algorithm, m)]
+    if missing:
+        raise ConfigError(f"run.algorithm = {config.run.algorithm!r} returned an object without {', '.join(missing)}")
+    return algorithm

@@ -1,0 +1,1 @@
+"""The built-in algorithms: :class:`~cvfl.server.algorithms.cvfl.Cvfl` and :class:`~cvfl.server.algorithms.vanilla.Vanilla`."""

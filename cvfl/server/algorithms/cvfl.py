@@ -1,0 +1,225 @@
+"""CVFL: Taïk, Mlika & Cherkaoui, *Clustered Vehicular Federated Learning* (IEEE T-ITS 2022).
+
+One round of Algorithm 2: cluster-head selection with RB allocation (Step 2,
+Algorithm 1 / problem 12), cluster formation by maximum-weight b-matching
+(Step 3, problem 13), two-tier FedAvg (Step 4, eq. 1), and — at round t_c, or
+when the mean local accuracy stalls — update clustering (Step 5), where raw
+updates go straight to the MEC and each cluster becomes a model version.
+
+:meth:`Cvfl.select_heads` is the seam of head-selection ablations
+(``examples/random_heads.py``).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from cvfl.common.aggregation import Update, apply_updates, fedavg
+from cvfl.common.config import Config
+from cvfl.common.diversity import diversity_index
+from cvfl.common.seeding import rng
+from cvfl.rounds.algorithm import AlgorithmState, RoundContext
+from cvfl.rounds.messages import PlanInfo, RoundOutcome, RoundPlan, VehiclePlan
+from cvfl.rounds.timeline import slotted_direct_uploads, transfer_s
+from cvfl.server import clustering, matching, scheduling
+from cvfl.server.booking import book_uploads
+
+
+@dataclass(frozen=True)
+class CvflState(AlgorithmState):
+    """The model versions, and whether (and when) Step 5 has run or is due."""
+
+    clustered: bool = False
+    cluster_next_round: bool = False  # Step 5 is due: the accuracy stalled, or a raw round collected nothing
+    accuracy_history: tuple[float, ...] = ()  # mean local accuracy after each round
+
+
+class Cvfl:
+    """The CVFL process of the paper."""
+
+    name = "cvfl"
+
+    def __init__(self, config: Config) -> None:
+        self.config = config
+
+    def init(self, initial_params: np.ndarray) -> CvflState:
+        return CvflState(versions=(np.asarray(initial_params, dtype=np.float32),))
+
+    # -- planning (Steps 2–3, or Step 5's raw round) -------------------------------
+
+    def plan(self, state: CvflState, context: RoundContext) -> tuple[RoundPlan, PlanInfo]:
+        step5 = self._is_clustering_round(state, context.round_index)
+        if len(context.ids) == 0:
+            return RoundPlan(context.round_index, ()), PlanInfo(clustering_round=step5)
+        if step5:
+            return self._plan_raw_round(context), PlanInfo(clustering_round=True)
+        return self._plan_clusters(state, context)
+
+    def diversity(self, context: RoundContext) -> np.ndarray:
+        """Return each available vehicle's diversity index I_k (eq. 9)."""
+        d = self.config.diversity
+        return diversity_index(
+            np.stack([f.label_histogram for f in context.feedback]),
+            context.age_rounds,
+            self.config.run.rounds,
+            gamma=(d.gamma_diversity, d.gamma_size, d.gamma_age),
+            size_normalisation=d.size_normalisation,
+        )
+
+    def select_heads(self, context: RoundContext, priority: np.ndarray | None = None) -> scheduling.Schedule:
+        """Return Step 2's cluster-heads and RBs: Algorithm 1's greedy knapsack on I_k / c_k.
+
+        ``priority`` (aligned with ``context.ids``) replaces I_k / c_k as the order of the visit.
+        """
+        cfg = self.config
+        return scheduling.select_cluster_heads(
+            self.diversity(context),
+            context.world.v2i_rate_bps[context.ids],
+            context.deadline_s,
+            context.estimate_s,
+            context.model_bits,
+            cfg.cluster.delta_s,
+            aggregation_s=cfg.cluster.aggregation_s,
+            resource_blocks=cfg.radio.resource_blocks,
+            rb_sharing=cfg.radio.rb_sharing,
+            priority=priority,
+        )
+
+    def _plan_clusters(self, state: CvflState, context: RoundContext) -> tuple[RoundPlan, PlanInfo]:
+        """Plan Steps 2–4 (all indices below are into ``context.ids``)."""
+        cfg = self.config
+        ids, estimate_s, actual_s, bits = context.ids, context.estimate_s, context.actual_s, context.model_bits
+        v2i_rate_bps = context.world.v2i_rate_bps[ids]
+        v2v_rate_bps = context.world.v2v_rate_bps[np.ix_(ids, ids)]
+        link_lifetime_s = context.world.link_lifetime_s[np.ix_(ids, ids)]
+        tick = time.perf_counter()
+        schedule = self.select_heads(context)
+        schedule_seconds = time.perf_counter() - tick
+        heads = np.asarray(schedule.heads, dtype=np.int64)
+        preferences = np.stack([f.preferences for f in context.feedback])
+        head_version = preferences[heads].argmax(axis=1) if len(heads) else np.zeros(0, dtype=np.int64)
+        candidates = np.setdiff1d(np.arange(len(ids)), heads)
+
+        tick = time.perf_counter()
+        assignment = np.full(len(candidates), -1, dtype=np.int64)
+        objective = 0.0
+        if len(heads) and len(candidates) and cfg.cluster.max_members > 0:
+            # Step 3 weight R: 1 with one model; else the accuracy of the head's version on the member's data
+            relation = preferences[np.ix_(candidates, head_version)] if len(state.versions) > 1 else None
+            weights = matching.formation_weights(
+                relation,
+                estimate_s[candidates],
+                v2v_rate_bps[np.ix_(candidates, heads)],
+                link_lifetime_s[np.ix_(candidates, heads)],
+                estimate_s[heads],
+                bits,
+                cfg.cluster.delta_s,
+            )
+            assignment = matching.solve_b_matching(weights, cfg.cluster.max_members, method=cfg.cluster.matching_solver)
+            objective = matching.matching_objective(weights, assignment)
+        matching_seconds = time.perf_counter() - tick
+
+        # The heads' real training times may push uploads back: re-book them on their RBs (docs/decisions.md, "re-booked").
+        rbs_of = [schedule.resource_blocks_of(int(h)) for h in heads]
+        upload_s = np.array([transfer_s(bits, v2i_rate_bps[h, list(rbs)].sum()) for h, rbs in zip(heads, rbs_of)])
+        ready_to_upload_s = actual_s[heads] + cfg.cluster.delta_s + cfg.cluster.aggregation_s
+        _, head_arrival_s = book_uploads(rbs_of, schedule.upload_start_s, ready_to_upload_s, upload_s,
+                                         context.deadline_s[heads])
+        plans = []
+        for i, h in enumerate(heads):
+            collect_s = actual_s[h] + cfg.cluster.delta_s  # the head waits δ after its own training
+            rbs = rbs_of[i]
+            members = [int(candidates[j]) for j in np.flatnonzero(assignment == i)]
+            plans.append(VehiclePlan(
+                vehicle_id=int(ids[h]),
+                role="head",
+                model_version=int(head_version[i]),
+                members=tuple(int(ids[v]) for v in members),
+                resource_blocks=rbs,
+                ready_s=float(actual_s[h]),
+                arrival_s=float(head_arrival_s[i]),
+                deadline_s=float(context.deadline_s[h]),
+                collect_deadline_s=float(collect_s),
+            ))
+            for v in members:
+                plans.append(VehiclePlan(
+                    vehicle_id=int(ids[v]),
+                    role="member",
+                    model_version=int(head_version[i]),
+                    head_id=int(ids[h]),
+                    ready_s=float(actual_s[v]),
+                    arrival_s=float(actual_s[v] + transfer_s(bits, v2v_rate_bps[v, h])),
+                    # eq. 8 / problem 13: the link must outlast the upload, and the head stops collecting
+                    deadline_s=float(min(link_lifetime_s[v, h] * cfg.world.link_lifetime_factor, collect_s)),
+                ))
+        info = PlanInfo(matching_objective=float(objective), schedule_seconds=schedule_seconds,
+                        matching_seconds=matching_seconds)
+        return RoundPlan(context.round_index, tuple(sorted(plans, key=lambda p: p.vehicle_id))), info
+
+    # -- Step 5 -------------------------------------------------------------------
+
+    def _is_clustering_round(self, state: CvflState, round_index: int) -> bool:
+        cfg = self.config
+        if not cfg.clustering_active or state.clustered:
+            return False
+        return round_index == cfg.clustering.round or state.cluster_next_round
+
+    def _plan_raw_round(self, context: RoundContext) -> RoundPlan:
+        """Plan Step 5: a fraction of the available vehicles upload raw updates of the global model."""
+        cfg, ids = self.config, context.ids
+        count = min(len(ids), max(2, int(np.ceil(cfg.clustering.fraction * len(ids)))))
+        chosen = np.sort(rng(cfg.run.seed, "raw", context.round_index).choice(len(ids), size=count, replace=False))
+        vehicles = ids[chosen]
+        deadline_s = context.deadline_s[chosen]
+        arrival_s, block = slotted_direct_uploads(
+            context.actual_s[chosen], context.world.v2i_rate_bps[vehicles], deadline_s, context.model_bits
+        )
+        return RoundPlan(context.round_index, tuple(
+            VehiclePlan(
+                vehicle_id=int(k),
+                role="raw",
+                model_version=0,
+                resource_blocks=(int(block[i]),),
+                ready_s=float(context.actual_s[chosen[i]]),
+                arrival_s=float(arrival_s[i]),
+                deadline_s=float(deadline_s[i]),
+            )
+            for i, k in enumerate(vehicles)
+        ))
+
+    # -- aggregation --------------------------------------------------------------
+
+    def aggregate_head(self, updates: Sequence[Update]) -> Update:
+        return fedavg(updates)  # eq. 1, first tier: weights = sample counts
+
+    def aggregate(self, state: CvflState, info: PlanInfo, outcome: RoundOutcome) -> CvflState:
+        updates = [r.update for r in outcome.received]
+        if not updates:
+            # a Step 5 round that collected nothing is tried again next round
+            return replace(state, cluster_next_round=info.clustering_round or state.cluster_next_round)
+        if not info.clustering_round:
+            merged = apply_updates(dict(enumerate(state.versions)), updates)  # eq. 1, per model version
+            return replace(state, versions=tuple(merged[v] for v in range(len(state.versions))))
+        state = replace(state, clustered=True, cluster_next_round=False)
+        if len(updates) < 2:
+            # Too few raw updates to compare: keep training the one model.
+            return replace(state, versions=(apply_updates({0: state.versions[0]}, updates)[0],))
+        labels = clustering.cluster_updates(
+            np.stack([u.delta for u in updates]), self.config.clustering.max_clusters, self.config.clustering.linkage
+        )
+        return replace(state, versions=tuple(clustering.model_versions_from_clusters(state.versions[0], updates, labels)))
+
+    def observe(self, state: CvflState, local_accuracy_mean: float) -> CvflState:
+        """Return the state with Step 5 due when the accuracy stalled for ``clustering.stall_rounds``."""
+        cfg = self.config.clustering
+        history = (*state.accuracy_history, local_accuracy_mean)
+        state = replace(state, accuracy_history=history)
+        if cfg.stall_rounds <= 0 or state.clustered or len(history) <= cfg.stall_rounds:
+            return state
+        if max(history[-cfg.stall_rounds:]) < max(history[: -cfg.stall_rounds]) + cfg.stall_tolerance:
+            return replace(state, cluster_next_round=True)
+        return state

@@ -1,0 +1,152 @@
+"""Run set-up shared by every transport: the seeded task, population, world, algorithm and engine; outputs.
+
+``cvfl simulate`` (:mod:`cvfl.simulation`) and ``cvfl-server`` (:mod:`cvfl.server.cli`) build their
+engine here and write the same outputs: ``config.toml``, ``metrics.jsonl`` and
+``summary.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cvfl.common.channel import RadioParams
+from cvfl.common.config import Config, dump_config
+from cvfl.common.models import get_flat, serialized_size_bits, set_flat
+from cvfl.common.mobility import FreewayParams
+from cvfl.common.population import Population, make_population
+from cvfl.common.seeding import seed_everything
+from cvfl.common.task import Task, load_task
+from cvfl.common.world import World, WorldParams
+from cvfl.rounds.algorithm import Algorithm, load_algorithm
+from cvfl.server.engine import TIMING_FIELDS, Fleet, RoundEngine
+
+
+def make_world(config: Config) -> World:
+    """Return the emulated world the config describes."""
+    params = WorldParams(
+        scenario=config.run.scenario,
+        mobility=config.world.mobility,
+        resource_blocks=config.radio.resource_blocks,
+        v2v_bandwidth_hz=config.radio.rb_bandwidth_hz,
+        radio=RadioParams(
+            noise_dbm=config.radio.noise_dbm,
+            tx_power_dbm=config.radio.tx_power_dbm,
+            rb_bandwidth_hz=config.radio.rb_bandwidth_hz,
+            v2v_range_m=config.world.v2v_range_m,
+        ),
+        freeway=FreewayParams(
+            road_length_m=config.world.road_length_m, bs_position_m=config.world.road_length_m / 2
+        ),
+    )
+    return World(params, config.run.vehicles, config.run.seed)
+
+
+@dataclass
+class GroupTestEvaluator:
+    """``test_accuracy``: mean over shift groups of the group's preferred version on its test split."""
+
+    task: Task
+    population: Population
+    model: torch.nn.Module
+
+    def __post_init__(self) -> None:
+        self._x = [self.task.features("test", i) for i in self.population.test_indices]
+        self._y = [torch.from_numpy(np.asarray(y, dtype=np.int64)) for y in self.population.test_labels]
+        self._groups = self.population.shift_groups
+
+    def __call__(self, versions: Sequence[np.ndarray], preferred: np.ndarray) -> float:
+        scores = []
+        for g in range(self.population.num_groups):
+            group = preferred[self._groups == g]
+            votes = np.bincount(group[group >= 0], minlength=len(versions))  # −1: did not report
+            set_flat(self.model, versions[int(votes.argmax())])
+            scores.append(self.task.evaluate(self.model, self._x[g], self._y[g]))
+        return float(np.mean(scores))
+
+
+@dataclass
+class RunSetup:
+    """What every transport's server side needs: the task, population, algorithm, model and evaluator."""
+
+    task: Task
+    population: Population
+    algorithm: Algorithm
+    model: torch.nn.Module
+    initial_params: np.ndarray
+    model_bits: int
+    evaluator: GroupTestEvaluator
+
+
+def prepare_run(config: Config) -> RunSetup:
+    """Return the seeded task, population, algorithm and initial model of ``config``."""
+    seed_everything(config.run.seed)
+    torch.set_num_threads(config.training.threads)
+    algorithm = load_algorithm(config)  # first: a bad plug-in fails before the data set is read
+    task = load_task(config)
+    population = make_population(config, task)
+    model = task.build_model()
+    bits = config.radio.model_size_bits or serialized_size_bits(model)
+    return RunSetup(task, population, algorithm, model, get_flat(model), bits,
+                    GroupTestEvaluator(task, population, model))
+
+
+def build_engine(config: Config, setup: RunSetup, fleet: Fleet) -> RoundEngine:
+    """Return the round engine of ``config`` driving ``fleet``."""
+    return RoundEngine(config, make_world(config), fleet, setup.algorithm, setup.initial_params, setup.model_bits,
+                       setup.evaluator)
+
+
+def summarize(history: Sequence[dict], wall_seconds: float) -> dict:
+    """Return the run summary: final and best accuracy, mean heads and participants, wall time."""
+    accuracy = [m["test_accuracy"] for m in history]
+    return {
+        "algorithm": history[0]["algorithm"] if history else None,
+        "rounds": len(history),
+        "final_test_accuracy": accuracy[-1] if accuracy else None,
+        "best_test_accuracy": max(accuracy) if accuracy else None,
+        "mean_n_cluster_heads": float(np.mean([m["n_cluster_heads"] for m in history])) if history else 0.0,
+        "mean_n_participants": float(np.mean([m["n_participants"] for m in history])) if history else 0.0,
+        "total_n_lost": int(sum(m["n_lost"] for m in history)),
+        "final_n_model_versions": history[-1]["n_model_versions"] if history else 0,
+        "wall_seconds": wall_seconds,
+    }
+
+
+def run_engine(
+    engine: RoundEngine, config: Config, out_dir: str | Path | None = None, on_round: Callable[[dict], None] | None = None
+) -> tuple[list[dict], dict]:
+    """Run ``engine`` to the end; return (metrics per round, summary) and write the run's outputs."""
+    started = time.perf_counter()
+    out = Path(out_dir) if out_dir is not None else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        dump_config(config, out / "config.toml")
+    metrics_file = open(out / "metrics.jsonl", "w") if out is not None else None
+    try:
+        def record(metrics: dict) -> None:
+            if metrics_file is not None:
+                metrics_file.write(json.dumps(metrics) + "\n")
+                metrics_file.flush()
+            if on_round is not None:
+                on_round(metrics)
+
+        history = engine.run(record)
+    finally:
+        if metrics_file is not None:
+            metrics_file.close()
+    summary = summarize(history, time.perf_counter() - started)
+    if out is not None:
+        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return history, summary
+
+
+def strip_timing(metrics: dict) -> dict:
+    """Return ``metrics`` without its wall-clock fields (which differ between identical runs)."""
+    return {k: v for k, v in metrics.items() if k not in TIMING_FIELDS}

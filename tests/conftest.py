@@ -1,0 +1,341 @@
+"""What the test modules share: markers, the CLI runner, a tiny IDX data set, servers to test against.
+
+Markers (registered in ``pyproject.toml``):
+
+- ``slow``: the test starts processes (the CLI, servers, vehicles, builds), network
+  namespaces or takes many seconds; ``make test-fast`` (``pytest -m "not slow"``)
+  leaves it out, ``make test`` runs it.
+- ``fmnist``: the test needs the real Fashion-MNIST; where ``cvfl`` cannot find it
+  the test is skipped with the reason ``locate_dataset`` gives (where it looked,
+  how to get it). Tests that only need *a* task use :data:`BLOBS` instead.
+
+What starts something the test must stop is a fixture (``http_mirror``,
+``grpc_loopback``, ``cvfl_server``: stopped when the test ends, also when it
+failed); plain functions are imported (``from tests.conftest import run_cli``):
+:func:`run_cli`, :func:`one_line_error`, :func:`write_tiny_dataset`,
+:func:`blobs_config`.
+"""
+
+from __future__ import annotations
+
+import functools
+import http.server
+import json
+import subprocess
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cvfl.common.config import Config, dump_config, load_config
+from cvfl.common.datasets import locate_dataset, write_idx
+from cvfl.common.errors import DataError
+from cvfl.launch import program_command, stop_all
+
+CLI_TIMEOUT_S = 120  # a hung program fails its test instead of hanging the suite
+SERVER_TIMEOUT_S = 300  # the same for a whole networked run (they take well under a minute)
+
+BLOBS = ("run.task=tests.blobs:make_blobs", "data.num_shards=40", "data.max_shards=8")
+"""Overrides that run the tiny task of ``tests/blobs.py``: at most 4 of its 6 shards per class are
+dealt (≤ 8 a vehicle), so ≥ 100 training images per class are left for local evaluation data,
+whatever the seed and the number of vehicles (≤ 40)."""
+
+
+# --- markers ---------------------------------------------------------------------------
+
+
+@functools.cache
+def fashion_mnist_missing() -> str | None:
+    """Return why Fashion-MNIST cannot be used here (where cvfl looked, how to get it), or None."""
+    try:
+        locate_dataset("fmnist")
+    except DataError as exc:
+        return f"needs Fashion-MNIST: {exc}"
+    return None
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    wanting = [item for item in items if item.get_closest_marker("fmnist")]
+    if wanting and (reason := fashion_mnist_missing()):
+        for item in wanting:
+            item.add_marker(pytest.mark.skip(reason=reason))
+
+
+# --- the command line --------------------------------------------------------------------
+
+
+def run_cli(*args: str, module: str = "cvfl.cli", timeout_s: float = CLI_TIMEOUT_S,
+            **kwargs) -> subprocess.CompletedProcess:
+    """Return the finished run of ``module``'s ``main()`` with ``args`` in a fresh interpreter (text output)."""
+    return subprocess.run([*program_command(module), *args], capture_output=True, text=True, timeout=timeout_s,
+                          **kwargs)
+
+
+def one_line_error(result: subprocess.CompletedProcess) -> str:
+    """Return the one line a failed program printed on stderr; fail unless it failed so, without a traceback."""
+    assert result.returncode != 0, f"exit 0; stdout: {result.stdout}"
+    assert "Traceback" not in result.stderr + result.stdout, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    return lines[0]
+
+
+# --- a tiny data set in IDX files --------------------------------------------------------
+
+
+def write_tiny_dataset(directory: Path, n_train: int = 40, n_test: int = 20, gz: bool = True, seed: int = 0) -> Path:
+    """Return ``directory`` after writing into it the four IDX files of a small random 28x28 data set.
+
+    Labels cycle through 0–9; pixels are random. ``gz`` writes the ``.gz`` names (as mirrors serve them).
+    """
+    rng = np.random.default_rng(seed)
+    directory.mkdir(parents=True, exist_ok=True)
+    arrays = {
+        "train-images-idx3-ubyte": rng.integers(0, 256, (n_train, 28, 28), dtype=np.uint8),
+        "train-labels-idx1-ubyte": (np.arange(n_train) % 10).astype(np.uint8),
+        "t10k-images-idx3-ubyte": rng.integers(0, 256, (n_test, 28, 28), dtype=np.uint8),
+        "t10k-labels-idx1-ubyte": (np.arange(n_test) % 10).astype(np.uint8),
+    }
+    for stem, array in arrays.items():
+        write_idx(directory / f"{stem}{'.gz' if gz else ''}", array)
+    return directory
+
+
+# --- the tiny task ---------------------------------------------------------------------
+
+
+def blobs_config(*overrides: str, **options) -> Config:
+    """Return the config of a run on the tiny task of ``tests/blobs.py`` (12 vehicles, 3 rounds unless given)."""
+    options.setdefault("rounds", 3)
+    options.setdefault("vehicles", 12)
+    return load_config(None, [*BLOBS, *overrides], **options)
+
+
+# --- an HTTP mirror on loopback ------------------------------------------------------------
+
+
+class HttpMirror:
+    """A ThreadingHTTPServer on 127.0.0.1 serving one directory; ``requests`` records the paths asked for."""
+
+    def __init__(self, root: Path) -> None:
+        self.requests: list[str] = []
+        record = self.requests
+
+        class Handler(http.server.SimpleHTTPRequestHandler):
+            def do_GET(self):
+                record.append(self.path)
+                super().do_GET()
+
+            def log_message(self, *args):  # keep test output quiet
+                pass
+
+        self.httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(Handler, directory=str(root)))
+        self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}/"
+        self.thread = threading.Thread(target=self.httpd.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
+        self.thread.start()
+
+    def close(self) -> None:
+        self.httpd.shutdown()
+        self.httpd.server_close()
+        self.thread.join(timeout=5)
+
+
+@pytest.fixture
+def http_mirror() -> Iterator[Callable[[Path], HttpMirror]]:
+    """``http_mirror(root)``: serve ``root`` over HTTP on loopback until the test ends."""
+    mirrors: list[HttpMirror] = []
+
+    def start(root: Path) -> HttpMirror:
+        mirrors.append(HttpMirror(root))
+        return mirrors[-1]
+
+    yield start
+    for mirror in mirrors:
+        mirror.close()
+
+
+# --- gRPC services on loopback -------------------------------------------------------------
+
+
+class GrpcLoopback:
+    """Starts cvfl's gRPC services on free loopback ports; :meth:`close` stops them and their channels.
+
+    Each method returns a channel whose client limit is ten times the server's, so what a
+    server refuses for size is refused by the server, not by the client.
+    """
+
+    def __init__(self) -> None:
+        self._opened: list[tuple[object, object]] = []
+
+    def _connect(self, server, port: int, max_message_bytes: int):
+        import grpc
+
+        from cvfl.common.wire import channel_options
+
+        channel = grpc.insecure_channel(f"127.0.0.1:{port}", options=channel_options(10 * max_message_bytes))
+        self._opened.append((server, channel))
+        return channel
+
+    def mec(self, fleet, max_message_bytes: int):
+        """Return a channel to the MEC service of ``fleet`` (a ``RemoteFleet``), served with that message limit."""
+        from cvfl.server.service import serve
+
+        server, port = serve(fleet, "127.0.0.1:0", max_message_bytes)
+        return self._connect(server, port, max_message_bytes)
+
+    def head(self, service, max_message_bytes: int):
+        """Return a channel to a cluster-head's V2V ``service`` (a ``HeadService``), served with that limit."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        import grpc
+
+        from cvfl.common.wire import channel_options
+
+        server = grpc.server(ThreadPoolExecutor(4), handlers=service.handlers(),
+                             options=channel_options(max_message_bytes))
+        port = server.add_insecure_port("127.0.0.1:0")
+        server.start()
+        return self._connect(server, port, max_message_bytes)
+
+    def close(self) -> None:
+        for server, channel in reversed(self._opened):
+            channel.close()
+            server.stop(None)
+        self._opened.clear()
+
+
+@pytest.fixture
+def grpc_loopback() -> Iterator[GrpcLoopback]:
+    """cvfl's gRPC services on loopback (``grpc_loopback.mec(fleet, limit)``, ``.head(service, limit)``)."""
+    loopback = GrpcLoopback()
+    yield loopback
+    loopback.close()
+
+
+# --- cvfl-server and cvfl-vehicle processes ------------------------------------------------
+
+
+class CvflServer:
+    """A ``cvfl-server --events`` process, read one event at a time, and the vehicles started for it.
+
+    ``popen`` starts a process (default :class:`subprocess.Popen`; a network-namespace
+    test bed passes its own). The server's log is ``directory / "server.log"``, its
+    outputs go to ``directory / "out"``; :meth:`stop` ends every process started here.
+    After ``timeout_s`` the server is killed: a hung run fails its test (the event
+    stream ends) instead of hanging the suite.
+    """
+
+    def __init__(self, config: Config, directory: Path, listen: str = "127.0.0.1:0",
+                 popen: Callable[..., subprocess.Popen] = subprocess.Popen,
+                 timeout_s: float = SERVER_TIMEOUT_S) -> None:
+        self.directory, self.out, self.log = directory, directory / "out", directory / "server.log"
+        self.vehicles: list[subprocess.Popen] = []
+        self._logs = [open(self.log, "w")]
+        dump_config(config, directory / "config.toml")
+        self.process = popen(
+            [*program_command("cvfl.server.cli"), "--listen", listen, "--config", str(directory / "config.toml"),
+             "--out", str(self.out), "--events", "--log-level", "INFO"],
+            stdout=subprocess.PIPE, stderr=self._logs[0], text=True)
+        self._watchdog = threading.Timer(timeout_s, self.process.kill)
+        self._watchdog.daemon = True
+        self._watchdog.start()
+        try:
+            self.address = self.next("listening")["address"]
+        except BaseException:
+            self.stop()
+            raise
+
+    def next(self, kind: str) -> dict:
+        """Return the server's next event of ``kind``; fail when the run ends (or the server exits) first."""
+        for line in self.process.stdout:
+            event = json.loads(line)
+            if event["event"] == kind:
+                return event
+            if event["event"] == "done":
+                break
+        raise AssertionError(f"the server ended before a {kind!r} event; see {self.log}")
+
+    def start_vehicle(self, *options: str, vehicle_id: int | str = "auto", log_name: str | None = None,
+                      popen: Callable[..., subprocess.Popen] | None = None) -> subprocess.Popen:
+        """Return a started ``cvfl-vehicle`` of this server (``--vehicle-id``, then ``options``), logging to a file."""
+        name = log_name or f"vehicle-{vehicle_id}-{time.monotonic_ns()}.log"  # a restarted vehicle: a new log
+        self._logs.append(open(self.directory / name, "w"))
+        vehicle = (popen or subprocess.Popen)(
+            [*program_command("cvfl.vehicle.cli"), "--server", self.address, "--vehicle-id", str(vehicle_id),
+             "--log-level", "INFO", *options], stdout=subprocess.DEVNULL, stderr=self._logs[-1])
+        self.vehicles.append(vehicle)
+        return vehicle
+
+    def metrics(self) -> list[dict]:
+        """Return the rounds the server wrote to ``out/metrics.jsonl``."""
+        return [json.loads(line) for line in (self.out / "metrics.jsonl").read_text().splitlines()]
+
+    def stop(self) -> None:
+        """Stop the server and every vehicle started here (those still running); close their logs."""
+        self._watchdog.cancel()
+        stop_all([self.process, *self.vehicles])
+        for handle in self._logs:
+            handle.close()
+
+    def __enter__(self) -> CvflServer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+@pytest.fixture
+def cvfl_server(tmp_path) -> Iterator[Callable[..., CvflServer]]:
+    """``cvfl_server(config, directory=tmp_path, listen=..., popen=...)``: a listening :class:`CvflServer`.
+
+    Every server started (and its vehicles) is stopped when the test ends, also when it failed.
+    """
+    servers: list[CvflServer] = []
+
+    def start(config: Config, directory: Path | None = None, **kwargs) -> CvflServer:
+        servers.append(CvflServer(config, directory or tmp_path, **kwargs))
+        return servers[-1]
+
+    yield start
+    for server in servers:
+        server.stop()
+
+
+# --- label sets of the real data sets' sizes (partition tests) --------------------------------
+
+MNIST_TRAIN_COUNTS = [5923, 6742, 5958, 6131, 5842, 5421, 5918, 6265, 5851, 5949]  # MNIST's real class counts
+MNIST_TEST_COUNTS = [980, 1135, 1032, 1010, 982, 892, 958, 1028, 974, 1009]
+
+
+def shuffled_labels(counts, seed: int = 0) -> np.ndarray:
+    """Return a shuffled label array with ``counts[c]`` labels of class ``c``."""
+    return np.random.default_rng(seed).permutation(np.repeat(np.arange(len(counts)), counts))
+
+
+# --- launch ≡ simulate ---------------------------------------------------------------------
+
+RANDOM_HEADS = f"{Path(__file__).resolve().parents[1] / 'examples' / 'random_heads.py'}:make_algorithm"
+"""``run.algorithm`` of the worked plug-in example, by absolute file path."""
+
+
+def _same_metric(a, b) -> bool:
+    """Return whether two metric values are equal: floats up to float noise, lists element by element."""
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_same_metric(x, y) for x, y in zip(a, b))
+    if isinstance(a, float) or isinstance(b, float):
+        return a == pytest.approx(b, rel=1e-6, abs=1e-7, nan_ok=True)
+    return a == b
+
+
+def assert_same_metrics(networked: list[dict], simulated: list[dict]) -> None:
+    """Fail unless both runs have the same rounds with equal values in every field but the wall-clock timings."""
+    from cvfl.server.engine import TIMING_FIELDS
+
+    assert len(networked) == len(simulated)
+    for net, sim in zip(networked, simulated):
+        assert set(net) == set(sim)
+        for key in sorted(set(sim) - set(TIMING_FIELDS)):
+            assert _same_metric(net[key], sim[key]), (sim["round"], key, net[key], sim[key])

@@ -1,0 +1,39 @@
+"""`cvfl launch` ≡ `cvfl simulate` on every metric except wall-clock timings, lost updates and plug-ins included.
+
+Real processes on loopback (a server and ten vehicles) on the tiny task of
+tests/blobs.py, against the in-process run of the same config and seed.
+"""
+
+import json
+
+import pytest
+
+from cvfl.launch import launch
+from cvfl.simulation import run_simulation
+from tests.conftest import RANDOM_HEADS, assert_same_metrics, blobs_config
+
+pytestmark = pytest.mark.slow  # 11-process runs
+
+# jitter × 4 on slow CPUs: some members miss their head's collection deadline every round
+LOSSY = ("training.time_jitter=3.0", "training.batch_seconds=0.1")
+
+
+def _launched(config, out) -> list[dict]:
+    launch(config, out)
+    return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_a_run_with_lost_updates_is_the_same_over_the_network(tmp_path):
+    config = blobs_config(*LOSSY, vehicles=10, rounds=3, seed=3)
+    simulated, _ = run_simulation(config)
+    networked = _launched(config, tmp_path)
+    assert sum(m["n_lost"] for m in simulated) > 0  # the case the metrics used to disagree on (train_loss)
+    assert_same_metrics(networked, simulated)
+
+
+def test_a_plug_in_algorithm_plans_the_same_over_the_network(tmp_path):
+    config = blobs_config(vehicles=10, rounds=3, seed=4, algorithm=RANDOM_HEADS)
+    simulated, _ = run_simulation(config)
+    networked = _launched(config, tmp_path)
+    assert {m["algorithm"] for m in networked} == {"random-heads"}
+    assert_same_metrics(networked, simulated)
