@@ -28,14 +28,7 @@ from cvfl.common.partition import (
     swap_labels,
     vehicle_labels,
 )
-
-# MNIST's real class counts (not multiples of 50) and Fashion-MNIST's (6000 each).
-MNIST_TRAIN_COUNTS = [5923, 6742, 5958, 6131, 5842, 5421, 5918, 6265, 5851, 5949]
-MNIST_TEST_COUNTS = [980, 1135, 1032, 1010, 982, 892, 958, 1028, 974, 1009]
-
-
-def shuffled_labels(counts, seed=0) -> np.ndarray:
-    return np.random.default_rng(seed).permutation(np.repeat(np.arange(len(counts)), counts))
+from tests.conftest import MNIST_TEST_COUNTS, MNIST_TRAIN_COUNTS, shuffled_labels
 
 
 @pytest.fixture(scope="module")
@@ -225,22 +218,23 @@ def test_group_test_labels_apply_the_groups_swap(fmnist_shift, fmnist_labels):
 
 
 def test_eval_sets_follow_each_vehicles_train_labels(fmnist_shift, fmnist_labels):
-    train, test = fmnist_labels
+    train, _ = fmnist_labels
     p = fmnist_shift
+    held = np.concatenate(p.vehicle_indices)
     for k in range(p.n_vehicles):
         n_train = len(p.vehicle_indices[k])
         ev = p.eval_indices[k]
         assert len(ev) == max(20, int(np.floor(0.2 * n_train + 0.5)))
-        assert len(np.unique(ev)) == len(ev)  # no repeats when the pool suffices
-        # drawn from its own group's test split
-        assert np.isin(ev, p.test_group_indices[p.shift_group[k]]).all()
+        assert len(np.unique(ev)) == len(ev)  # without replacement
+        # drawn from training images no vehicle trains on (the test split is the report's alone)
+        assert not np.isin(ev, held).any()
         train_hist = label_histogram(train[p.vehicle_indices[k]])
-        eval_hist = label_histogram(test[ev])
+        eval_hist = label_histogram(train[ev])
         assert set(np.flatnonzero(eval_hist)) <= set(np.flatnonzero(train_hist))
         np.testing.assert_allclose(eval_hist / len(ev), train_hist / n_train, atol=1 / len(ev) + 1e-9)
         # and seen through the same swap as the vehicle's training data
         np.testing.assert_array_equal(
-            label_histogram(eval_labels(p, test, k)) > 0,
+            label_histogram(eval_labels(p, train, k)) > 0,
             label_histogram(vehicle_labels(p, train, k)) > 0,
         )
 

@@ -16,6 +16,12 @@ demand by :func:`vehicle_labels`, :func:`eval_labels` and
 labels *at those indices*. (The authors' code swapped by reordering the data
 while keeping old indices, which mixed the groups: REFERENCE §3, bug 1.)
 
+A vehicle's local evaluation data (its preferences, eq. 4's R_{k,h}) come from
+the *train* split, from images that no vehicle trains on in this run (the
+shards left unallocated and the per-class remainders too small for a shard).
+The test split is kept for the reported ``test_accuracy`` alone, so the data
+that choose a group's model version never score it.
+
 Every random choice comes from one seed through ``numpy.random.default_rng``;
 each stage (shards, allocation, groups, test split, evaluation sets) draws
 from its own child generator, so the same seed always gives the same
@@ -31,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cvfl.common.errors import ConfigError, DataError
+from cvfl.common.eval_sets import local_eval_sets
 
 __all__ = [
     "SWAP_PAIRS",
@@ -299,9 +306,11 @@ class Partition:
         Per group, the label pairs it swaps (``()`` for a group with original
         labels).
     eval_indices
-        Per vehicle, int64 indices into the *test* set: its local evaluation
-        data, with the label proportions of its train shards, drawn from the
-        test split of its group.
+        Per vehicle, int64 indices into the *train* set (not the test set):
+        its local evaluation data, with the label proportions of its train
+        shards, drawn from the training images that no vehicle holds, so
+        disjoint from every vehicle's ``vehicle_indices`` and from the test
+        set the report scores.
     test_group_indices
         Per group, int64 indices into the test set: a disjoint split covering
         it, stratified by label. Accuracy is averaged over groups (paper §V).
@@ -339,42 +348,6 @@ def _split_test(test_labels: np.ndarray, n_groups: int, rng: np.random.Generator
             parts[(j + offset) % n_groups].append(piece)
         offset += len(idx) % n_groups
     return [np.sort(np.concatenate(p)).astype(np.int64) for p in parts]
-
-
-def _apportion(histogram: np.ndarray, total: int) -> np.ndarray:
-    """Return integer counts summing to ``total``, proportional to ``histogram`` (largest remainder)."""
-    exact = histogram * (total / histogram.sum())
-    counts = np.floor(exact).astype(np.int64)
-    short = total - int(counts.sum())
-    if short:
-        # Stable: ties go to the lower label, so the result is deterministic.
-        order = np.argsort(-(exact - counts), kind="stable")
-        counts[order[:short]] += 1
-    return counts
-
-
-def _eval_sample(
-    histogram: np.ndarray,
-    size: int,
-    pool: np.ndarray,
-    test_labels: np.ndarray,
-    group: int,
-    rng: np.random.Generator,
-) -> np.ndarray:
-    """Return ``size`` test indices from ``pool`` whose label counts follow ``histogram``."""
-    chosen = []
-    for c, need in enumerate(_apportion(histogram, size)):
-        if need == 0:
-            continue
-        candidates = pool[test_labels[pool] == c]
-        if len(candidates) == 0:
-            raise DataError(
-                f"the test split of group {group} has no sample of label {c}, "
-                f"needed for a vehicle's evaluation set; the test set is too small"
-            )
-        # Without replacement when the pool allows; otherwise keep the proportions by repeating.
-        chosen.append(rng.choice(candidates, need, replace=need > len(candidates)))
-    return np.sort(np.concatenate(chosen)).astype(np.int64)
 
 
 def make_partition(
@@ -416,18 +389,21 @@ def make_partition(
         1, 30).
     eval_fraction, min_eval_samples
         Each vehicle's evaluation set has
-        ``max(min_eval_samples, round(eval_fraction * |D_k|))`` test samples
-        (round half up) with the label proportions of its train shards, drawn
-        from its group's test split (without replacement unless a label runs
-        short). Evaluation sets of different vehicles may overlap.
+        ``max(min_eval_samples, round(eval_fraction * |D_k|))`` samples (round
+        half up) with the label proportions of its train shards, drawn without
+        replacement from the *training* images that no vehicle holds (its
+        group's swap is applied to their labels by :func:`eval_labels`).
+        Evaluation sets of different vehicles may overlap; none overlaps any
+        vehicle's training data or the test set.
     keep_original_group
         With shift, add a last group that keeps the original labels.
 
     Raises
     ------
     ConfigError
-        On out-of-range parameters, an unknown ``dataset`` with shift, or
-        fewer vehicles than groups.
+        On out-of-range parameters, an unknown ``dataset`` with shift, fewer
+        vehicles than groups, or too few unheld training images of a label for
+        a vehicle's evaluation set (many vehicles holding most shards).
     DataError
         On malformed labels.
     """
@@ -464,14 +440,8 @@ def make_partition(
     test_group_indices = _split_test(test_labels, n_groups, split_rng)
 
     num_classes = int(max(train_labels.max(), test_labels.max())) + 1
-    eval_indices = []
-    for k, indices in enumerate(vehicle_indices):
-        size = max(min_eval_samples, int(np.floor(eval_fraction * len(indices) + 0.5)))
-        histogram = label_histogram(train_labels[indices], num_classes)
-        g = int(shift_group[k])
-        eval_indices.append(
-            _eval_sample(histogram, size, test_group_indices[g], test_labels, g, eval_rng)
-        )
+    eval_indices = local_eval_sets(train_labels, vehicle_indices, num_classes, eval_fraction, min_eval_samples,
+                                   eval_rng)
 
     return Partition(
         vehicle_indices=vehicle_indices,
@@ -488,10 +458,14 @@ def vehicle_labels(partition: Partition, train_labels: np.ndarray, k: int) -> np
     return swap_labels(np.asarray(train_labels)[partition.vehicle_indices[k]], pairs)
 
 
-def eval_labels(partition: Partition, test_labels: np.ndarray, k: int) -> np.ndarray:
-    """Return the labels of vehicle ``k``'s evaluation set, with its group's swap applied."""
+def eval_labels(partition: Partition, train_labels: np.ndarray, k: int) -> np.ndarray:
+    """Return the labels of vehicle ``k``'s evaluation set, with its group's swap applied.
+
+    ``train_labels`` are the original labels of the *train* split, which
+    ``partition.eval_indices`` index (not the test split's).
+    """
     pairs = partition.swap_pairs[int(partition.shift_group[k])]
-    return swap_labels(np.asarray(test_labels)[partition.eval_indices[k]], pairs)
+    return swap_labels(np.asarray(train_labels)[partition.eval_indices[k]], pairs)
 
 
 def group_test_labels(partition: Partition, test_labels: np.ndarray, g: int) -> np.ndarray:

@@ -19,13 +19,19 @@ from cvfl.common.task import Task
 
 @dataclass(frozen=True)
 class VehicleData:
-    """One vehicle's local data (as indices) and compute speed."""
+    """One vehicle's local data (as indices) and compute speed.
+
+    ``train_indices`` and ``eval_indices`` both index the task's train split:
+    read the features with ``task.features("train", ...)`` for either.
+    """
 
     vehicle_id: int
     train_indices: np.ndarray  # into the task's train split
     train_labels: np.ndarray  # after its group's label swap
-    eval_indices: np.ndarray  # into the task's test split: its local evaluation data
-    eval_labels: np.ndarray
+    # Its local evaluation data (preferences), indices into the task's *train* split
+    # (images no vehicle trains on), never the test split that scores test_accuracy.
+    eval_indices: np.ndarray
+    eval_labels: np.ndarray  # after its group's label swap
     shift_group: int
     batch_seconds: float  # emulated seconds per mini-batch on this vehicle's CPU
 
@@ -74,7 +80,7 @@ def make_population(config: Config, task: Task) -> Population:
             train_indices=np.asarray(partition.vehicle_indices[k]),
             train_labels=np.asarray(part.vehicle_labels(partition, task.train_labels, k)),
             eval_indices=np.asarray(partition.eval_indices[k]),
-            eval_labels=np.asarray(part.eval_labels(partition, task.test_labels, k)),
+            eval_labels=np.asarray(part.eval_labels(partition, task.train_labels, k)),
             shift_group=int(partition.shift_group[k]),
             batch_seconds=float(t.batch_seconds * speed[k]),
         )

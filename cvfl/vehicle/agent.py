@@ -31,7 +31,7 @@ class VehicleAgent:
         self.seed = seed
         self._train_x = task.features("train", data.train_indices)
         self._train_y = torch.from_numpy(np.asarray(data.train_labels, dtype=np.int64))
-        self._eval_x = task.features("test", data.eval_indices)
+        self._eval_x = task.features("train", data.eval_indices)  # held-out training images, never scored
         self._eval_y = torch.from_numpy(np.asarray(data.eval_labels, dtype=np.int64))
         self.label_histogram = np.bincount(data.train_labels, minlength=task.num_classes)
 
