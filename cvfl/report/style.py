@@ -39,7 +39,9 @@ def figure_legend(figure: Figure, axes: Sequence, loc: str = "outside lower cent
     for ax in axes:
         for handle, label in zip(*ax.get_legend_handles_labels()):
             entries.setdefault(label, handle)
-    columns = 1 if "right" in loc else min(3, len(entries))
+    # long labels (a variant's name) get two columns, so the legend fits under the figure
+    widest = max((len(label) for label in entries), default=0)
+    columns = 1 if "right" in loc else min(2 if widest > 30 else 3, len(entries))
     figure.legend(list(entries.values()), list(entries), loc=loc, ncols=columns, fontsize="small")
 
 
