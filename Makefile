@@ -2,7 +2,7 @@
 # `make test-fast` leaves out the tests marked slow (processes, networks, builds): for edit-test loops.
 PYTHON ?= python3
 
-.PHONY: demo test test-fast install proto
+.PHONY: demo test test-fast install proto docker-demo
 
 install: .installed
 
@@ -18,3 +18,7 @@ test: install
 
 test-fast: install
 	$(PYTHON) -m pytest -m "not slow"
+
+# docker/compose.yaml on this machine, offline (VEHICLES, ROUNDS: default 10, 5); outputs in runs/docker-demo
+docker-demo: install
+	$(PYTHON) scripts/docker_demo.py

@@ -7,7 +7,16 @@
 # cvfl's dependencies (read from pyproject.toml alone), then cvfl's sources; editing
 # the code rebuilds only the last layer. No data set is baked in: mount one
 # read-only at /data (compose.yaml does) and pass --data-dir /data.
-FROM python:3.11-slim
+#
+# Two build arguments, for machines without Docker Hub or the PyTorch index (README,
+# "Building offline"); their defaults are the online build:
+#   BASE_IMAGE   an image with Python 3.11, `python` and pip on PATH (default python:3.11-slim)
+#   TORCH_INDEX  the index torch comes from (default the CPU index); empty: the torch
+#                2.13.0 wheel in TORCH_WHEELS, a directory of the build context (default
+#                docker/wheels, empty unless you put the wheel there), its dependencies
+#                from pip's default index
+ARG BASE_IMAGE=python:3.11-slim
+FROM ${BASE_IMAGE}
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
@@ -17,7 +26,12 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 # PyTorch first, from its CPU-only index: the default index would resolve the CUDA
 # build (gigabytes). 2.13.0 is the version the project is tested with; the
 # constraint file keeps any later install from moving it.
-RUN pip install --index-url https://download.pytorch.org/whl/cpu "torch==2.13.0" \
+ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
+ARG TORCH_WHEELS=docker/wheels
+COPY ${TORCH_WHEELS}/ /tmp/torch-wheels/
+RUN if [ -n "$TORCH_INDEX" ]; then pip install --index-url "$TORCH_INDEX" "torch==2.13.0"; \
+    else pip install /tmp/torch-wheels/torch-2.13.0[+-]*.whl; fi \
+    && rm -rf /tmp/torch-wheels \
     && echo "torch==2.13.0" > /etc/pip-constraints.txt
 ENV PIP_CONSTRAINT=/etc/pip-constraints.txt
 

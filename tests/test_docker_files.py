@@ -297,23 +297,66 @@ def _index(instructions, predicate, what):
     raise AssertionError(f"the Dockerfile has no {what}")
 
 
+def build_args() -> dict[str, str]:
+    """Return the Dockerfile's build arguments and their defaults (``ARG NAME=default``)."""
+    return dict(a.partition("=")[::2] for k, a in dockerfile() if k == "ARG")
+
+
+def with_build_args(text: str, overrides: dict[str, str] | None = None) -> str:
+    """Return ``text`` with ``${NAME}`` / ``$NAME`` of the build arguments substituted (defaults, then ``overrides``)."""
+    return interpolate(text, {**build_args(), **(overrides or {})})
+
+
 def test_dockerfile_base_torch_then_dependencies_then_sources():
     steps = dockerfile()
-    assert steps[0][0] == "FROM" and re.fullmatch(r"python:3\.11-slim(-\w+)?", steps[0][1]), steps[0]
+    (first_from,) = [i for i, (k, _) in enumerate(steps) if k == "FROM"]
+    assert all(k == "ARG" for k, _ in steps[:first_from])  # only the base image's argument comes before FROM
+    base = with_build_args(steps[first_from][1])
+    assert re.fullmatch(r"python:3\.11-slim(-\w+)?", base), base  # the online default
     torch = _index(steps, lambda k, a: k == "RUN" and "torch==" in a, "RUN installing torch")
     pinned = re.search(r"torch==([\w.+]+)", steps[torch][1])[1]
     assert Version(pinned) == Version("2.13.0")
-    assert "--index-url https://download.pytorch.org/whl/cpu" in steps[torch][1]
+    assert build_args()["TORCH_INDEX"] == "https://download.pytorch.org/whl/cpu"
+    assert '--index-url "$TORCH_INDEX"' in steps[torch][1]
     (torch_requirement,) = [Requirement(r) for r in PYPROJECT["project"]["dependencies"] if Requirement(r).name == "torch"]
     assert torch_requirement.specifier.contains(pinned), f"torch {pinned} is outside pyproject's {torch_requirement}"
     copy_pyproject = _index(steps, lambda k, a: k == "COPY" and a.split()[0] == "pyproject.toml", "COPY pyproject.toml")
     dependencies = _index(steps, lambda k, a: k == "RUN" and "requirements" in a, "RUN installing the dependencies")
     copy_sources = _index(steps, lambda k, a: k == "COPY" and a.split()[0].rstrip("/") == "cvfl", "COPY cvfl/")
     install = _index(steps, lambda k, a: k == "RUN" and "pip install --no-deps ." in a, "RUN pip install --no-deps .")
-    first_copy = _index(steps, lambda k, a: k == "COPY", "COPY")
+    first_copy = _index(steps, lambda k, a: k == "COPY" and a.split()[0] != "${TORCH_WHEELS}/", "COPY")
     assert torch < first_copy <= copy_pyproject < dependencies < copy_sources < install
     # the one file copied with pyproject.toml's layer is pyproject.toml: source edits keep the dependency layer
-    assert [a for k, a in steps[:dependencies] if k == "COPY"] == ["pyproject.toml ./"]
+    assert [a for k, a in steps[torch:dependencies] if k == "COPY"] == ["pyproject.toml ./"]
+    # before torch, only the offline wheels' directory (docker/wheels: README.md alone unless one puts a wheel there)
+    assert [a for k, a in steps[:torch] if k == "COPY"] == ["${TORCH_WHEELS}/ /tmp/torch-wheels/"]
+    assert build_args()["TORCH_WHEELS"] == "docker/wheels"
+
+
+@pytest.mark.slow  # runs the torch step's shell twice
+def test_dockerfile_torch_step_uses_the_index_or_else_the_wheel_in_the_context(tmp_path):
+    run = next(a for k, a in dockerfile() if k == "RUN" and "torch==" in a)
+    fake_bin = tmp_path / "bin"
+    fake_bin.mkdir()
+    (fake_bin / "pip").write_text('#!/bin/sh\necho "pip $*" >> "$LOG"\n')
+    (fake_bin / "pip").chmod(0o755)
+    wheels = tmp_path / "tmp" / "torch-wheels"
+    wheels.mkdir(parents=True)
+    (wheels / "torch-2.13.0+cpu-cp311-cp311-manylinux_2_28_x86_64.whl").touch()
+    script = run.replace("/tmp/torch-wheels", str(wheels)).replace("/etc/pip-constraints.txt", str(tmp_path / "c"))
+
+    def pip_calls(torch_index: str) -> list[str]:
+        log = tmp_path / f"log{len(torch_index)}"
+        wheels.mkdir(parents=True, exist_ok=True)
+        (wheels / "torch-2.13.0+cpu-cp311-cp311-manylinux_2_28_x86_64.whl").touch()
+        env = {"PATH": f"{fake_bin}:/usr/bin:/bin", "LOG": str(log), "TORCH_INDEX": torch_index}
+        subprocess.run(["sh", "-c", script], env=env, check=True)
+        assert (tmp_path / "c").read_text().strip() == "torch==2.13.0"
+        return log.read_text().splitlines()
+
+    assert pip_calls(build_args()["TORCH_INDEX"]) == [
+        'pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0']
+    assert pip_calls("") == [f"pip install {wheels}/torch-2.13.0+cpu-cp311-cp311-manylinux_2_28_x86_64.whl"]
 
 
 @pytest.mark.slow  # runs the step's python
@@ -396,7 +439,7 @@ def test_build_context_holds_what_the_dockerfile_copies_and_builds_the_package(t
                 if line.strip() and not line.startswith("#")]
     tracked = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
     context = [p for p in tracked if _dockerignore_admits(p, patterns)]
-    copied = [a.split()[:-1] for k, a in dockerfile() if k == "COPY"]
+    copied = [with_build_args(a).split()[:-1] for k, a in dockerfile() if k == "COPY"]
     for sources in copied:
         for source in sources:
             assert (ROOT / source).exists(), f"COPY {source}: no such file"
@@ -404,6 +447,10 @@ def test_build_context_holds_what_the_dockerfile_copies_and_builds_the_package(t
     assert not [p for p in context if p.startswith(("tests/", "docs/", "runs/", ".git"))]
     assert not _dockerignore_admits("cvfl/__pycache__/cli.cpython-311.pyc", patterns)
     assert not _dockerignore_admits("docker/.env", patterns)
+    # the offline build's wheel is sent; git keeps it out of the repository
+    assert _dockerignore_admits("docker/wheels/torch-2.13.0+cpu-cp311-cp311-manylinux_2_28_x86_64.whl", patterns)
+    ignored = subprocess.run(["git", "check-ignore", "-q", "docker/wheels/torch-2.13.0+cpu-cp311-x.whl"], cwd=ROOT)
+    assert ignored.returncode == 0
     # the context alone builds the package (as `pip install --no-deps .` does in the image)
     for path in context:
         (tmp_path / "ctx" / path).parent.mkdir(parents=True, exist_ok=True)

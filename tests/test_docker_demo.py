@@ -1,0 +1,173 @@
+"""The images for real: docker/compose.yaml and the concept-shift demo run on a Docker engine of this machine.
+
+The same steps as ``make docker-demo`` (scripts/docker_demo.py): the engine the
+environment reaches, or — as root — our own dockerd under ~/.cache/cvfl/docker (apt
+installs docker.io and debootstrap, pip compose-go, when missing); the base image
+bootstrapped from Debian once and cached; the cvfl image built offline. Each test runs
+its own compose project (its own bridge network, the server's port on loopback only)
+and removes it, volumes included. Nothing is pulled from or pushed to a registry.
+Skipped, saying why, only where no engine is reachable and none can be started.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+
+from cvfl.common.config import load_config
+from cvfl.common.datasets import DEBIAN_FASHION_MNIST_DIR
+from cvfl.simulation import run_simulation
+from tests.conftest import assert_same_metrics
+
+pytestmark = [pytest.mark.slow, pytest.mark.docker]
+
+ROOT = Path(__file__).resolve().parent.parent
+_spec = importlib.util.spec_from_file_location("docker_demo", ROOT / "scripts" / "docker_demo.py")
+docker_demo = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(docker_demo)
+
+RUN_TIMEOUT_S = 240  # one small compose run on 2 cores takes about 20 s
+
+
+@pytest.fixture(scope="module")
+def engine():
+    """Yield a Docker engine with the cvfl image built from this checkout (our dockerd stopped at the end)."""
+    if not DEBIAN_FASHION_MNIST_DIR.is_dir():
+        pytest.skip(f"compose.yaml mounts Fashion-MNIST from {DEBIAN_FASHION_MNIST_DIR} (apt-get install dataset-fashion-mnist)")
+    engine = docker_demo.Engine()
+    try:
+        engine.start()
+        engine.compose_cli()
+        base = docker_demo.ensure_base_image(engine)
+    except docker_demo.DockerUnavailable as error:
+        engine.stop()
+        pytest.skip(f"no Docker engine here: {error}")
+    try:
+        docker_demo.build_image(engine, base)
+        yield engine
+    finally:
+        engine.stop()
+
+
+class ComposeRun:
+    """One detached compose project of the demo's files; ``down`` with its volumes at the end."""
+
+    def __init__(self, engine, files=("compose.yaml",), **settings):
+        self.run_name = settings.setdefault("RUN_NAME", "demo")
+        settings.setdefault("TIME_SCALE", 0)
+        self.project = docker_demo.Project(engine, f"cvfl-test-{uuid.uuid4().hex[:8]}", files, **settings)
+        self.engine = engine
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *_):
+        self.project.down()
+
+    def up(self, *args: str) -> None:
+        self.project.compose("up", "--detach", "--no-build", *args, capture_output=True)
+
+    def container(self, service: str) -> str:
+        (container,) = self.project.containers(service)
+        return container
+
+    def logs(self, container: str) -> str:
+        result = self.engine.docker("logs", container, capture_output=True, text=True)
+        return result.stdout + result.stderr
+
+    def wait(self) -> dict[str, int]:
+        """Wait for every container to exit; return their exit codes by service-replica name."""
+        containers = {c: self.project.engine.docker("inspect", "-f", "{{.Name}}", c, capture_output=True,
+                                                    text=True).stdout.strip().lstrip("/")
+                      for service in ("server", "vehicle") for c in self.project.containers(service)}
+        deadline = time.monotonic() + RUN_TIMEOUT_S
+        for container in containers:
+            self.engine.docker("wait", container, capture_output=True, timeout=max(1.0, deadline - time.monotonic()))
+        return {name: self.project.exit_code(c) for c, name in containers.items()}
+
+    def outputs(self, tmp_path: Path) -> tuple[list[dict], dict, Path]:
+        out = self.project.copy_out(self.run_name, tmp_path / self.run_name)
+        metrics = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+        return metrics, json.loads((out / "summary.json").read_text()), out
+
+
+def _by_service(codes: dict[str, int]) -> dict[str, list[int]]:
+    grouped: dict[str, list[int]] = {}
+    for name, code in sorted(codes.items()):
+        grouped.setdefault("server" if "-server-" in name else "vehicle", []).append(code)
+    return grouped
+
+
+def test_a_compose_run_is_cvfl_simulate_of_its_config_and_the_server_turned_healthy(engine, tmp_path):
+    # --scale vehicle=N with VEHICLES=N: the replicas take ids 0..N-1 at join
+    with ComposeRun(engine, VEHICLES=3, ROUNDS=3, SEED=2) as run:
+        run.up("--scale", "vehicle=3")
+        codes = _by_service(run.wait())
+        assert codes == {"server": [0], "vehicle": [0, 0, 0]}, run.logs(run.container("server"))
+        health = json.loads(engine.docker("inspect", "-f", "{{json .State.Health}}", run.container("server"),
+                                          capture_output=True, text=True).stdout)
+        assert any(check["ExitCode"] == 0 for check in health["Log"]), health  # the vehicles waited for it
+        networked, summary, out = run.outputs(tmp_path)
+    # the containers read the data set at /data; the same files on this host
+    config = load_config(out / "config.toml", [f"run.data_dir={DEBIAN_FASHION_MNIST_DIR}"])
+    assert (config.run.vehicles, config.run.rounds, config.run.seed) == (3, 3, 2)
+    simulated, _ = run_simulation(config)
+    assert_same_metrics(networked, simulated)
+    assert summary["rounds"] == 3
+
+
+def test_the_image_runs_as_the_non_root_user(engine):
+    result = engine.docker("run", "--rm", "--network", "none", docker_demo.CVFL_IMAGE, "id", "-u", "-n",
+                           capture_output=True, text=True)
+    assert result.stdout.split() == ["cvfl"]
+    uid = engine.docker("run", "--rm", "--network", "none", docker_demo.CVFL_IMAGE, "id", "-u",
+                        capture_output=True, text=True).stdout.strip()
+    assert uid == "10001"
+
+
+def test_the_shift_demo_ends_with_two_model_versions(engine, tmp_path):
+    with ComposeRun(engine, ("compose.yaml", "compose.shift.yaml"), RUN_NAME="shift",
+                    VEHICLES=4, ROUNDS=3, CLUSTERING_ROUND=1) as run:
+        run.up()
+        assert set(run.wait().values()) == {0}
+        metrics, summary, _ = run.outputs(tmp_path)
+    assert summary["final_n_model_versions"] == 2
+    assert [m["n_model_versions"] for m in metrics][-1] == 2
+
+
+def test_a_vehicle_killed_mid_round_is_counted_lost_and_the_run_completes(engine, tmp_path):
+    # parking lot: every vehicle is scheduled every round; TIME_SCALE=1: a round lasts seconds
+    with ComposeRun(engine, VEHICLES=4, ROUNDS=3, SCENARIO="parking-lot", TIME_SCALE=1,
+                    SERVER_ARGS="--set network.grace_s=10") as run:
+        run.up()
+        server = run.container("server")
+        deadline = time.monotonic() + RUN_TIMEOUT_S
+        while "round 1/3" not in run.logs(server):  # round 2 under way: its plans are out
+            assert time.monotonic() < deadline, run.logs(server)
+            time.sleep(0.2)
+        victim = run.project.containers("vehicle")[0]
+        engine.docker("kill", victim, capture_output=True)
+        codes = run.wait()
+        metrics, summary, _ = run.outputs(tmp_path)
+    assert sorted(codes.values()) == [0, 0, 0, 0, 137]  # the server and 3 vehicles exit 0; SIGKILL
+    assert summary["rounds"] == 3
+    assert metrics[1]["n_lost"] >= 1
+    assert summary["total_n_lost"] >= 1
+
+
+def test_a_replica_beyond_vehicles_is_refused_and_the_run_completes(engine, tmp_path):
+    with ComposeRun(engine, VEHICLES=2, ROUNDS=2) as run:
+        run.up("--scale", "vehicle=3")
+        codes = run.wait()
+        refused = [c for c in run.project.containers("vehicle") if run.project.exit_code(c) != 0]
+        assert len(refused) == 1, codes
+        assert "taken" in run.logs(refused[0])  # RESOURCE_EXHAUSTED: all 2 vehicle ids are taken
+        _, summary, _ = run.outputs(tmp_path)
+    assert _by_service(codes)["server"] == [0]
+    assert summary["rounds"] == 2
