@@ -200,9 +200,12 @@ def build_image(engine: Engine, base: str, image: str = CVFL_IMAGE) -> float:
     """Build the cvfl image offline from ``base``; return the seconds it took."""
     torch_wheel_into_context()
     started = time.monotonic()
-    engine.docker("build", "--network", "host", "-f", "docker/Dockerfile", "--build-arg", f"BASE_IMAGE={base}",
-                  "--build-arg", "TORCH_INDEX=", "-t", image, ".", cwd=ROOT)
-    return time.monotonic() - started
+    engine.docker("build", "--force-rm", "--network", "host", "-f", "docker/Dockerfile",
+                  "--build-arg", f"BASE_IMAGE={base}", "--build-arg", "TORCH_INDEX=", "-t", image, ".", cwd=ROOT)
+    seconds = time.monotonic() - started
+    if engine.started:  # our own engine: the images earlier builds left untagged
+        engine.docker("image", "prune", "--force", stdout=subprocess.DEVNULL)
+    return seconds
 
 
 def free_loopback_port() -> int:
@@ -288,6 +291,9 @@ def main() -> int:
                 log(f"containers exited non-zero: {failed}")
                 return 1
             return 0
+        except KeyboardInterrupt:
+            log("interrupted: removing the project's containers, network and volume")
+            return 130
         except DockerUnavailable as error:
             log(f"cannot run: {error}")
             return 2
