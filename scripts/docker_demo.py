@@ -33,7 +33,6 @@ import signal
 import socket
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -130,6 +129,9 @@ class Engine:
             except subprocess.TimeoutExpired:
                 self.process.kill()
                 self.process.wait()
+        netns = self.cache / "exec" / "netns" / "default"  # dockerd's handle on the host's namespace
+        if os.path.ismount(netns):
+            subprocess.run(["umount", str(netns)], capture_output=True)
         self.process = None
         log("dockerd stopped")
 
