@@ -11,7 +11,7 @@ install: .installed
 	touch .installed
 
 demo: install
-	cvfl launch --vehicles 10 --rounds 5 --out runs/demo
+	cvfl launch --vehicles 10 --rounds 5 --out runs/demo --force
 
 test: install
 	$(PYTHON) -m pytest

@@ -49,6 +49,8 @@ def simulate(
     config: opt.ConfigFile = None,
     set_: opt.Set = None,
     out: opt.Out = Path("runs/latest"),
+    resume: opt.Resume = False,
+    force: opt.Force = False,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Run the CVFL process (or vanilla FL) in-process and write its metrics."""
@@ -68,7 +70,7 @@ def simulate(
                 bar, advance=1, acc=f"{m['test_accuracy']:.3f}", heads=m["n_cluster_heads"], part=m["n_participants"]
             )
 
-        history, summary = run_simulation(cfg, out, on_round)
+        history, summary = run_simulation(cfg, out, on_round, mode=opt.output_mode(resume, force))
     print_summary(summary, out)
 
 
@@ -87,6 +89,8 @@ def launch(
     set_: opt.Set = None,
     time_scale: opt.TimeScale = None,
     out: opt.Out = Path("runs/launch"),
+    resume: opt.Resume = False,
+    force: opt.Force = False,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Run the same process as `cvfl simulate` as real processes: one cvfl-server and N cvfl-vehicle on loopback."""
@@ -107,7 +111,7 @@ def launch(
                 progress.update(bar, advance=1, acc=f"{m['test_accuracy']:.3f}", heads=m["n_cluster_heads"],
                                 part=m["n_participants"])
 
-        summary = run_launch(cfg, out, on_event)
+        summary = run_launch(cfg, out, on_event, mode=opt.output_mode(resume, force))
     print_summary(summary, out, "cvfl launch")
 
 

@@ -21,6 +21,7 @@ from cvfl.common.config import Config, dump_config
 from cvfl.common.errors import CvflError
 
 _STOP_WAIT_S = 5.0
+_MODE_FLAGS = {"new": [], "resume": ["--resume"], "force": ["--force"]}  # the server's, for its --out
 
 
 def program_command(module: str) -> list[str]:
@@ -34,8 +35,12 @@ def launch(
     on_event: Callable[[dict], None] | None = None,
     log_dir: str | Path | None = None,
     extra_vehicle_args: list[str] | None = None,
+    mode: str = "new",
 ) -> dict:
-    """Run ``config`` as real processes on loopback; return the summary the server wrote."""
+    """Run ``config`` as real processes on loopback; return the summary the server wrote.
+
+    ``mode`` is the server's for ``out_dir``: ``"new"``, ``"resume"`` or ``"force"``.
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     logs = Path(log_dir) if log_dir is not None else out / "logs"
@@ -53,7 +58,7 @@ def launch(
         try:
             server = subprocess.Popen(
                 [*program_command("cvfl.server.cli"), "--listen", "127.0.0.1:0", "--config", str(config_path),
-                 "--out", str(out), "--events", "--log-level", "INFO"],
+                 "--out", str(out), "--events", "--log-level", "INFO", *_MODE_FLAGS[mode]],
                 stdout=subprocess.PIPE, stderr=log_file("server.log"), text=True,
             )
             children.append(server)
@@ -64,7 +69,10 @@ def launch(
                     address = event["address"]
                     break
             if address is None:
-                raise CvflError(f"cvfl-server exited before listening; see {logs / 'server.log'}")
+                server.wait()
+                handles[0].flush()
+                reason = (logs / "server.log").read_text().strip().splitlines()[-1:] or ["no output"]
+                raise CvflError(f"cvfl-server exited before listening ({reason[0]}); see {logs / 'server.log'}")
             for k in range(config.run.vehicles):
                 children.append(subprocess.Popen(
                     [*program_command("cvfl.vehicle.cli"), "--server", address, "--vehicle-id", str(k),

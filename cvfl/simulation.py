@@ -21,6 +21,7 @@ from cvfl.rounds.messages import Feedback, RoundOutcome, RoundPlan, Upload
 from cvfl.rounds.settlement import member_on_time, settle
 from cvfl.server.runner import RunSetup, build_engine, prepare_run, run_engine
 from cvfl.server.engine import RoundEngine
+from cvfl.server.outputs import Mode, RunOutputs
 from cvfl.vehicle.agent import VehicleAgent
 
 
@@ -79,8 +80,17 @@ def build_simulation(config: Config) -> tuple[RoundEngine, LocalFleet]:
 
 
 def run_simulation(
-    config: Config, out_dir: str | Path | None = None, on_round: Callable[[dict], None] | None = None
+    config: Config, out_dir: str | Path | None = None, on_round: Callable[[dict], None] | None = None,
+    mode: Mode = "new",
 ) -> tuple[list[dict], dict]:
-    """Run ``config`` in-process; return (metrics per round, summary) and write them to ``out_dir``."""
-    engine, _ = build_simulation(config)
-    return run_engine(engine, config, out_dir, on_round)
+    """Run ``config`` in-process; return (metrics per round, summary) and write them to ``out_dir``.
+
+    ``mode``: ``"new"`` refuses a directory that holds a run, ``"resume"`` continues
+    it from its checkpoint, ``"force"`` starts over.
+    """
+    if out_dir is None:
+        engine, _ = build_simulation(config)
+        return run_engine(engine, config, None, on_round)
+    with RunOutputs(out_dir, mode, config) as outputs:  # taken before the data set is read: a busy --out fails at once
+        engine, _ = build_simulation(config)
+        return run_engine(engine, config, outputs, on_round)

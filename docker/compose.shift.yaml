@@ -11,7 +11,7 @@ services:
       --shift --vehicles ${VEHICLES:-10} --rounds ${ROUNDS:-10} --seed ${SEED:-1}
       --scenario ${SCENARIO:-freeway} --dataset ${DATASET:-fmnist} --model ${MODEL:-mlp}
       --algorithm ${ALGORITHM:-cvfl} --time-scale ${TIME_SCALE:-1}
-      --out /runs/${RUN_NAME:-shift} --log-level ${LOG_LEVEL:-INFO} ${SERVER_ARGS:-}
+      --out /runs/${RUN_NAME:-shift} --force --log-level ${LOG_LEVEL:-INFO} ${SERVER_ARGS:-}
 
 configs:
   cvfl-config:

@@ -37,7 +37,7 @@ services:
       --vehicles ${VEHICLES:-10} --rounds ${ROUNDS:-10} --seed ${SEED:-1}
       --scenario ${SCENARIO:-freeway} --dataset ${DATASET:-fmnist} --model ${MODEL:-mlp}
       --algorithm ${ALGORITHM:-cvfl} --time-scale ${TIME_SCALE:-1}
-      --out /runs/${RUN_NAME:-demo} --log-level ${LOG_LEVEL:-INFO} ${SERVER_ARGS:-}
+      --out /runs/${RUN_NAME:-demo} --force --log-level ${LOG_LEVEL:-INFO} ${SERVER_ARGS:-}
     configs:
       - source: cvfl-config
         target: /etc/cvfl/config.toml

@@ -23,7 +23,7 @@ def _run(job: tuple[str, int, int, bool, list[str], str]) -> dict:
 
     algorithm, seed, rounds, shift, overrides, out = job
     config = load_config(None, overrides, algorithm=algorithm, seed=seed, rounds=rounds, shift=shift)
-    _, summary = run_simulation(config, Path(out) / f"{algorithm}-seed{seed}")
+    _, summary = run_simulation(config, Path(out) / f"{algorithm}-seed{seed}", mode="force")
     return summary | {"seed": seed}
 
 

@@ -24,7 +24,7 @@ import json
 import subprocess
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -230,14 +230,14 @@ class CvflServer:
 
     def __init__(self, config: Config, directory: Path, listen: str = "127.0.0.1:0",
                  popen: Callable[..., subprocess.Popen] = subprocess.Popen,
-                 timeout_s: float = SERVER_TIMEOUT_S) -> None:
+                 timeout_s: float = SERVER_TIMEOUT_S, server_args: Sequence[str] = ()) -> None:
         self.directory, self.out, self.log = directory, directory / "out", directory / "server.log"
         self.vehicles: list[subprocess.Popen] = []
         self._logs = [open(self.log, "w")]
         dump_config(config, directory / "config.toml")
         self.process = popen(
             [*program_command("cvfl.server.cli"), "--listen", listen, "--config", str(directory / "config.toml"),
-             "--out", str(self.out), "--events", "--log-level", "INFO"],
+             "--out", str(self.out), "--events", "--log-level", "INFO", *server_args],
             stdout=subprocess.PIPE, stderr=self._logs[0], text=True)
         self._watchdog = threading.Timer(timeout_s, self.process.kill)
         self._watchdog.daemon = True

@@ -196,7 +196,7 @@ def resolve_server_config(params: dict, model: dict, tmp_path: Path):
     (mounted,) = [c for c in server["configs"] if c["target"] == str(params["config"])]
     config_file = tmp_path / "config.toml"
     config_file.write_text(model["configs"][mounted["source"]]["content"])
-    options = {k: v for k, v in params.items() if k not in ("listen", "out", "events", "log_level", "config", "set_",
+    options = {k: v for k, v in params.items() if k not in ("listen", "out", "resume", "force", "events", "log_level", "config", "set_",
                                                             "data_dir", "time_scale")}
     # the data set is mounted at --data-dir in the container; here the host's copy stands in
     data_dir = DEBIAN_FASHION_MNIST_DIR if DEBIAN_FASHION_MNIST_DIR.is_dir() else None

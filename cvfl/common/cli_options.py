@@ -30,7 +30,16 @@ TimeScale = Annotated[
     Optional[float],
     typer.Option(help="Also wait the emulated durations × this factor (1 = real time; sets network.time_scale)."),
 ]
-Out = Annotated[Path, typer.Option(help="Output directory: config.toml, metrics.jsonl, summary.json.")]
+Out = Annotated[Path, typer.Option(help="Output directory: config.toml, metrics.jsonl, summary.json, checkpoint.npz.")]
+Resume = Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its last checkpointed round.")]
+Force = Annotated[bool, typer.Option("--force", help="Start over in an --out that holds a run (its outputs are replaced).")]
+
+
+def output_mode(resume: bool, force: bool) -> str:
+    """Return the RunOutputs mode of the --resume / --force flags."""
+    if resume and force:
+        raise CvflError("--resume and --force exclude each other: continue the run, or start it over")
+    return "resume" if resume else "force" if force else "new"
 
 
 def resolve(config: Optional[Path], overrides: Optional[list[str]], data_dir: Optional[Path],

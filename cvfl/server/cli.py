@@ -40,6 +40,8 @@ def serve(
     set_: opt.Set = None,
     time_scale: opt.TimeScale = None,
     out: opt.Out = Path("runs/server"),
+    resume: opt.Resume = False,
+    force: opt.Force = False,
     events: bool = typer.Option(False, help="Print one JSON line per event on stdout (for cvfl launch)."),
     log_level: str = typer.Option("WARNING", help="Python logging level."),
 ) -> None:
@@ -47,9 +49,18 @@ def serve(
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(name)s %(message)s", stream=sys.stderr)
     cfg = opt.resolve(config, set_, data_dir, scenario=scenario, dataset=dataset, model=model, algorithm=algorithm,
                       shift=shift, rounds=rounds, vehicles=vehicles, seed=seed, time_scale=time_scale)
-    from cvfl.server.service import RemoteFleet, serve as start
-    from cvfl.server.runner import build_engine, prepare_run, run_engine
+    from cvfl.server.outputs import RunOutputs
 
+    # --out first: a directory in use, read-only or holding a run fails before anyone joins
+    with RunOutputs(out, opt.output_mode(resume, force), cfg) as outputs:
+        _serve(cfg, listen, outputs, events)
+
+
+def _serve(cfg, listen: str, outputs, events: bool) -> None:
+    from cvfl.server.runner import build_engine, prepare_run, run_engine
+    from cvfl.server.service import RemoteFleet, serve as start
+
+    out = outputs.directory
     setup = prepare_run(cfg)
     emit = _emitter(events)
     fleet = RemoteFleet(
@@ -74,7 +85,7 @@ def serve(
             raise CvflError(f"no vehicle joined within network.join_timeout_s = {cfg.network.join_timeout_s} s")
         emit({"event": "started", "vehicles": len(joined)}, f"{len(joined)} vehicles connected; starting")
         engine = build_engine(cfg, setup, fleet)
-        history, summary = run_engine(engine, cfg, out, lambda m: emit(
+        history, summary = run_engine(engine, cfg, outputs, lambda m: emit(
             {"event": "round", "metrics": m},
             f"round {m['round']}/{cfg.run.rounds}: test_accuracy {m['test_accuracy']:.4f}, heads {m['n_cluster_heads']}, "
             f"participants {m['n_participants']}, lost {m['n_lost']}"))

@@ -12,6 +12,7 @@ plans, in-process (``cvfl simulate``) or over gRPC (``cvfl-server``).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ from cvfl.common.world import World
 from cvfl.rounds.algorithm import Algorithm, AlgorithmState, RoundContext
 from cvfl.rounds.messages import Feedback, PlanInfo, RoundOutcome, RoundPlan
 from cvfl.rounds.timeline import actual_training_s, capped_deadline_s
+from cvfl.server.checkpoint import Checkpoint, capture_rng_states, restore_rng_states, state_fields
 
 
 class Fleet(Protocol):
@@ -47,11 +49,16 @@ class EngineState:
 
     algorithm: AlgorithmState
     age_rounds: np.ndarray  # rounds since each vehicle last took part
-    elapsed_s: float = 0.0  # emulated length of the previous round (the world advances by it)
+    elapsed_history: tuple[float, ...] = ()  # emulated length of each finished round (continuous mobility)
 
     @property
     def versions(self) -> tuple[np.ndarray, ...]:
         return self.algorithm.versions
+
+    @property
+    def elapsed_s(self) -> float:
+        """Return the emulated length of the previous round (the world advances by it)."""
+        return self.elapsed_history[-1] if self.elapsed_history else 0.0
 
 
 class RoundEngine:
@@ -75,11 +82,11 @@ class RoundEngine:
         self.test_accuracy = test_accuracy
         self.state = EngineState(algorithm.init(initial_params), np.zeros(config.run.vehicles))
 
-    def run(self, on_round: Callable[[dict], None] | None = None) -> list[dict]:
-        """Return one metrics dict per round, calling ``on_round`` after each."""
-        feedback = self.fleet.feedback(1, self.state.versions)
+    def run(self, on_round: Callable[[dict], None] | None = None, first_round: int = 1) -> list[dict]:
+        """Return one metrics dict per round from ``first_round`` on, calling ``on_round`` after each."""
+        feedback = self.fleet.feedback(first_round, self.state.versions)
         history = []
-        for round_index in range(1, self.config.run.rounds + 1):
+        for round_index in range(first_round, self.config.run.rounds + 1):
             metrics, feedback = self.step(round_index, feedback)
             history.append(metrics)
             if on_round is not None:
@@ -93,12 +100,29 @@ class RoundEngine:
         plan, info = self.algorithm.plan(self.state.algorithm, context)
         outcome = self.fleet.execute(plan, self.state.versions)
         algorithm_state = self.algorithm.aggregate(self.state.algorithm, info, outcome)
-        self.state = EngineState(algorithm_state, self._aged(outcome), self._round_duration(plan))
+        self.state = EngineState(algorithm_state, self._aged(outcome),
+                                 (*self.state.elapsed_history, self._round_duration(plan)))
         next_feedback = self.fleet.feedback(round_index + 1, self.state.versions)
         metrics = self._metrics(round_index, plan, outcome, info, next_feedback)
         self.state.algorithm = self.algorithm.observe(self.state.algorithm, metrics["local_accuracy_mean"])
         metrics["wall_seconds"] = time.perf_counter() - started
         return metrics, next_feedback
+
+    def checkpoint(self) -> Checkpoint:
+        """Return the state after the last finished round, for :func:`~cvfl.server.checkpoint.save_checkpoint`."""
+        return Checkpoint(len(self.state.elapsed_history), state_fields(self.state.algorithm), self.state.age_rounds,
+                          self.state.elapsed_history, capture_rng_states())
+
+    def restore(self, checkpoint: Checkpoint) -> int:
+        """Continue from ``checkpoint``: return the first round still to run."""
+        template = self.state.algorithm  # the algorithm's initial state gives the state's type
+        self.state = EngineState(dataclasses.replace(template, **checkpoint.algorithm_state),
+                                 np.asarray(checkpoint.age_rounds, dtype=np.float64), checkpoint.elapsed_history)
+        # continuous mobility moves round r's placement by round r's length: rebuild them in order
+        for index in range(len(checkpoint.elapsed_history)):
+            self.world.placement(index, checkpoint.elapsed_history[index - 1] if index else 0.0)
+        restore_rng_states(checkpoint.rng_states)
+        return checkpoint.round_index + 1
 
     def _context(self, round_index: int, feedback: list[Feedback]) -> RoundContext:
         """Return what the algorithm may know this round: only vehicles that answered Step 1 take part."""

@@ -11,13 +11,12 @@ import json
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
 
 from cvfl.common.channel import RadioParams
-from cvfl.common.config import Config, dump_config
+from cvfl.common.config import Config, dumps_config
 from cvfl.common.models import get_flat, serialized_size_bits, set_flat
 from cvfl.common.mobility import FreewayParams
 from cvfl.common.population import Population, make_population
@@ -26,6 +25,7 @@ from cvfl.common.task import Task, load_task
 from cvfl.common.world import World, WorldParams
 from cvfl.rounds.algorithm import Algorithm, load_algorithm
 from cvfl.server.engine import TIMING_FIELDS, Fleet, RoundEngine
+from cvfl.server.outputs import RunOutputs
 
 
 def make_world(config: Config) -> World:
@@ -120,30 +120,33 @@ def summarize(history: Sequence[dict], wall_seconds: float) -> dict:
 
 
 def run_engine(
-    engine: RoundEngine, config: Config, out_dir: str | Path | None = None, on_round: Callable[[dict], None] | None = None
+    engine: RoundEngine, config: Config, outputs: RunOutputs | None = None,
+    on_round: Callable[[dict], None] | None = None,
 ) -> tuple[list[dict], dict]:
-    """Run ``engine`` to the end; return (metrics per round, summary) and write the run's outputs."""
-    started = time.perf_counter()
-    out = Path(out_dir) if out_dir is not None else None
-    if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        dump_config(config, out / "config.toml")
-    metrics_file = open(out / "metrics.jsonl", "w") if out is not None else None
-    try:
-        def record(metrics: dict) -> None:
-            if metrics_file is not None:
-                metrics_file.write(json.dumps(metrics) + "\n")
-                metrics_file.flush()
-            if on_round is not None:
-                on_round(metrics)
+    """Run ``engine`` to the end; return (metrics per round, summary), written to ``outputs`` when given.
 
-        history = engine.run(record)
-    finally:
-        if metrics_file is not None:
-            metrics_file.close()
-    summary = summarize(history, time.perf_counter() - started)
-    if out is not None:
-        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    ``outputs`` must be open (:meth:`RunOutputs.open`); a resumed one continues
+    from its checkpoint, and the history returned includes the rounds run before.
+    After every round its metrics line and then the checkpoint are written.
+    """
+    started = time.perf_counter()
+    first_round, previous = 1, []
+    if outputs is not None:
+        if outputs.checkpoint is not None:
+            first_round, previous = engine.restore(outputs.checkpoint), list(outputs.previous_metrics)
+        outputs.write_atomic("config.toml", dumps_config(config))
+
+    def record(metrics: dict) -> None:
+        if outputs is not None:
+            outputs.append_metrics(metrics)
+            outputs.save_checkpoint(engine.checkpoint())
+        if on_round is not None:
+            on_round(metrics)
+
+    history = previous + engine.run(record, first_round=first_round)
+    summary = summarize(history, time.perf_counter() - started) | {"resumed_from_round": first_round - 1}
+    if outputs is not None:
+        outputs.write_atomic("summary.json", json.dumps(summary, indent=2) + "\n")
     return history, summary
 
 

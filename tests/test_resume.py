@@ -1,0 +1,182 @@
+"""Crash-proof runs: a SIGKILLed run resumes to the uninterrupted one; a busy, read-only or full --out.
+
+Real `cvfl simulate` processes on the tiny task of tests/blobs.py.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import time
+
+import pytest
+
+from cvfl.common.config import dump_config
+from cvfl.launch import program_command
+from cvfl.server.checkpoint import load_checkpoint
+from cvfl.simulation import run_simulation
+from tests.conftest import CvflServer, assert_same_metrics, blobs_config, run_cli
+
+pytestmark = pytest.mark.slow
+
+# Step 5 at round 4 (clustering state), continuous mobility (the world's state), jitter: all must survive
+SLOW_ROUNDS = ("training.local_epochs=40", "clustering.round=4", "clustering.fraction=1.0",
+               "world.mobility=continuous", "training.time_jitter=0.5")
+ROUNDS = 8
+
+
+def _config(tmp_path, *overrides):
+    config = blobs_config(*SLOW_ROUNDS, *overrides, rounds=ROUNDS, seed=7, shift=True)
+    path = tmp_path / "config.toml"
+    dump_config(config, path)
+    return config, path
+
+
+def _start(config_path, out, *flags):
+    return subprocess.Popen([*program_command("cvfl.cli"), "simulate", "--config", str(config_path), "--out", str(out),
+                             "--quiet", *flags], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def _rounds_written(out) -> int:
+    path = out / "metrics.jsonl"
+    return len(path.read_text().splitlines()) if path.exists() else 0
+
+
+def _kill_after(process, out, rounds: int) -> int:
+    deadline = time.monotonic() + 120
+    while _rounds_written(out) < rounds or not (out / "checkpoint.npz").exists():
+        assert process.poll() is None, process.stderr.read()
+        assert time.monotonic() < deadline, "the run did not reach its round"
+        time.sleep(0.01)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    return _rounds_written(out)
+
+
+def one_line_error(result) -> str:
+    """Return the error line a failed run ended with (the tiny task logs a partition warning before it)."""
+    assert result.returncode != 0, result.stdout
+    assert "Traceback" not in result.stderr, result.stderr
+    line = result.stderr.strip().splitlines()[-1]
+    assert line.startswith("cvfl: error: "), result.stderr
+    return line
+
+
+def _metrics(out) -> list[dict]:
+    return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+@pytest.mark.parametrize("kill_after", [2, 5])
+def test_a_killed_simulation_resumes_to_the_uninterrupted_run(tmp_path, kill_after):
+    config, path = _config(tmp_path)
+    uninterrupted, _ = run_simulation(config)
+    out = tmp_path / "run"
+    killed_at = _kill_after(_start(path, out), out, kill_after)
+    assert killed_at < ROUNDS, "the run finished before it was killed"
+    with open(out / "metrics.jsonl", "a") as metrics:
+        metrics.write('{"round": 99, "test_acc')  # a line cut by the crash
+    refused = run_cli("simulate", "--config", str(path), "--out", str(out), "--quiet")
+    assert "already holds a run" in one_line_error(refused) and "--resume" in refused.stderr
+    resumed = run_cli("simulate", "--config", str(path), "--out", str(out), "--quiet", "--resume")
+    assert resumed.returncode == 0, resumed.stderr
+    assert_same_metrics(_metrics(out), uninterrupted)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["rounds"] == ROUNDS and 0 < summary["resumed_from_round"] < ROUNDS
+    assert summary["final_test_accuracy"] == pytest.approx(uninterrupted[-1]["test_accuracy"], abs=1e-6)
+
+
+def test_resume_refuses_another_configuration(tmp_path):
+    config, path = _config(tmp_path)
+    out = tmp_path / "run"
+    _kill_after(_start(path, out), out, 1)
+    (tmp_path / "other").mkdir()
+    _, other = _config(tmp_path / "other", "cluster.max_members=3")
+    result = run_cli("simulate", "--config", str(other), "--out", str(out), "--quiet", "--resume")
+    assert "needs the run's own configuration" in one_line_error(result)
+
+
+def test_a_second_run_on_a_busy_out_is_refused_naming_the_holder(tmp_path):
+    config, path = _config(tmp_path)
+    out = tmp_path / "run"
+    first = _start(path, out)
+    try:
+        while _rounds_written(out) < 1:
+            assert first.poll() is None, first.stderr.read()
+            time.sleep(0.01)
+        second = run_cli("simulate", "--config", str(path), "--out", str(out), "--quiet", "--force")
+        assert f"in use by another cvfl run (pid {first.pid})" in one_line_error(second)
+        assert first.wait(timeout=120) == 0
+    finally:
+        if first.poll() is None:
+            first.kill()
+    assert_same_metrics(_metrics(out), run_simulation(config)[0])  # the first run's outputs are whole
+
+
+@pytest.fixture
+def tmpfs(tmp_path):
+    """Mount small tmpfs file systems under tmp_path (root only); unmount them at the end."""
+    if os.geteuid() != 0:
+        pytest.skip("mounting a tmpfs needs root")
+    mounts = []
+
+    def mount(name: str, options: str):
+        point = tmp_path / name
+        point.mkdir()
+        result = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(point)], capture_output=True, text=True)
+        if result.returncode != 0:
+            pytest.skip(f"cannot mount a tmpfs here: {result.stderr.strip()}")
+        mounts.append(point)
+        return point
+
+    yield mount
+    for point in mounts:
+        subprocess.run(["umount", str(point)], check=False)
+
+
+def test_a_read_only_out_is_refused_before_the_run(tmp_path, tmpfs):
+    _, path = _config(tmp_path)
+    out = tmpfs("ro", "ro,size=64k")
+    result = run_cli("simulate", "--config", str(path), "--out", str(out), "--quiet")
+    assert "cannot write to the output directory" in one_line_error(result)
+
+
+def test_a_full_disk_is_one_line_and_keeps_the_last_checkpoint(tmp_path, tmpfs):
+    config, path = _config(tmp_path)
+    # room for the outputs of one round (a checkpoint is ~40 kB here), not for a second checkpoint beside it
+    probe = tmp_path / "probe"
+    run_simulation(blobs_config(*SLOW_ROUNDS, "training.local_epochs=1", rounds=1, seed=7, shift=True), probe)
+    one_round = sum(f.stat().st_size for f in probe.iterdir())
+    out = tmpfs("full", f"size={int(one_round * 1.5) // 4096 * 4096 + 4096}")
+    result = run_cli("simulate", "--config", str(path), "--out", str(out), "--quiet")
+    assert "the disk is full" in one_line_error(result)
+    done = _rounds_written(out)
+    checkpoint = load_checkpoint(out)
+    assert done >= 1 and checkpoint is not None  # it loads: whole,
+    assert checkpoint.round_index in (done - 1, done)  # and of the last complete round
+
+
+def test_a_killed_server_resumes_to_the_uninterrupted_run(tmp_path):
+    config = blobs_config("world.mobility=continuous", "clustering.round=3", "clustering.fraction=1.0",
+                          vehicles=6, rounds=6, seed=11, shift=True)
+    uninterrupted, _ = run_simulation(config)
+    server = CvflServer(config, tmp_path)
+    try:
+        for _ in range(config.run.vehicles):
+            server.start_vehicle()
+        while server.next("round")["metrics"]["round"] < 2:
+            pass
+        while not (server.out / "checkpoint.npz").exists():
+            time.sleep(0.01)
+        server.process.send_signal(signal.SIGKILL)
+        server.process.wait()
+        for vehicle in server.vehicles:  # without their server the vehicles end (they do not yet reconnect)
+            vehicle.wait(timeout=60)
+    finally:
+        server.stop()
+    with CvflServer(config, tmp_path, server_args=["--resume"]) as resumed:
+        for _ in range(config.run.vehicles):
+            resumed.start_vehicle()
+        summary = resumed.next("done")["summary"]
+        assert resumed.process.wait(timeout=60) == 0
+        assert summary["resumed_from_round"] >= 2
+        assert_same_metrics(resumed.metrics(), uninterrupted)
