@@ -63,7 +63,10 @@ def run(argv: list[str], **kwargs) -> subprocess.CompletedProcess:
 def _docker_ok(env: dict[str, str]) -> bool:
     if shutil.which("docker") is None:
         return False
-    return subprocess.run(["docker", "info"], env=env, capture_output=True, timeout=30).returncode == 0
+    try:
+        return subprocess.run(["docker", "info"], env=env, capture_output=True, timeout=30).returncode == 0
+    except subprocess.TimeoutExpired:  # a socket nobody answers on
+        return False
 
 
 def _apt_install(*packages: str) -> None:
@@ -143,7 +146,8 @@ class Engine:
         if subprocess.run(["docker", "compose", "version"], env=self.env, capture_output=True).returncode == 0:
             return ["docker", "compose"]
         if shutil.which("docker-compose") is None:
-            run([sys.executable, "-m", "pip", "install", "-q", "compose-go"])
+            if run([sys.executable, "-m", "pip", "install", "-q", "compose-go"], check=False).returncode != 0:
+                raise DockerUnavailable("no Docker Compose v2, and pip install compose-go failed")
         version = subprocess.run(["docker-compose", "version", "--short"], capture_output=True, text=True)
         if version.returncode != 0 or not version.stdout.strip().lstrip("v").startswith("2"):
             raise DockerUnavailable("no Docker Compose v2 (pip install compose-go)")
