@@ -180,3 +180,48 @@ def test_a_killed_server_resumes_to_the_uninterrupted_run(tmp_path):
         assert resumed.process.wait(timeout=60) == 0
         assert summary["resumed_from_round"] >= 2
         assert_same_metrics(resumed.metrics(), uninterrupted)
+
+
+@pytest.mark.parametrize("kill_after", [2, 4])
+def test_vehicles_ride_out_a_server_restart(tmp_path, kill_after):
+    config = blobs_config("world.mobility=continuous", "clustering.round=3", "clustering.fraction=1.0",
+                          vehicles=6, rounds=6, seed=13, shift=True)
+    uninterrupted, _ = run_simulation(config)
+    first = CvflServer(config, tmp_path)
+    vehicles = [first.start_vehicle(vehicle_id=k) for k in range(config.run.vehicles)]
+    try:
+        while first.next("round")["metrics"]["round"] < kill_after:
+            pass
+        while not (first.out / "checkpoint.npz").exists():
+            time.sleep(0.01)
+        first.process.send_signal(signal.SIGKILL)
+        first.process.wait()
+        time.sleep(2)
+        assert all(v.poll() is None for v in vehicles), "a vehicle gave up on its server"
+        first.vehicles.clear()  # they belong to the next server now
+    finally:
+        first.stop()
+    # the same address: the vehicles call it again
+    with CvflServer(config, tmp_path, listen=first.address, server_args=["--resume"]) as resumed:
+        resumed.vehicles.extend(vehicles)
+        summary = resumed.next("done")["summary"]
+        assert resumed.process.wait(timeout=60) == 0
+        assert all(v.wait(timeout=60) == 0 for v in vehicles)
+    assert summary["resumed_from_round"] >= kill_after
+    assert_same_metrics(resumed.metrics(), uninterrupted)
+
+
+def test_a_vehicle_gives_up_on_a_frozen_server_in_one_line(tmp_path):
+    config = blobs_config("network.reconnect_s=3", vehicles=4, rounds=30, seed=2)
+    server = CvflServer(config, tmp_path)
+    try:
+        vehicles = [server.start_vehicle(vehicle_id=k, log_name=f"v{k}.log") for k in range(config.run.vehicles)]
+        server.next("round")
+        server.process.send_signal(signal.SIGSTOP)
+        codes = [v.wait(timeout=90) for v in vehicles]  # keepalive (20 s) + reconnect_s
+        assert all(code != 0 for code in codes)
+        last = (tmp_path / "v0.log").read_text().strip().splitlines()[-1]
+        assert "did not come back within network.reconnect_s = 3 s" in last, last
+    finally:
+        server.process.send_signal(signal.SIGCONT)
+        server.stop()

@@ -147,6 +147,8 @@ class NetworkConfig:
     max_message_bytes: int = 4 * 1024 * 1024  # gRPC message limit; larger tensors are chunked
     # > 0: processes also wait the emulated durations × this factor (1 = real time), for demos
     time_scale: float = 0.0
+    # a vehicle whose server went away tries to rejoin the same run for this long, then exits
+    reconnect_s: float = 120.0
 
 
 @dataclass
@@ -226,6 +228,7 @@ _MINIMUM = {
     ("network", "join_timeout_s"): (0, False),
     ("network", "max_message_bytes"): (1024, True),
     ("network", "time_scale"): (0, True),
+    ("network", "reconnect_s"): (0, True),
 }
 
 

@@ -30,8 +30,23 @@ class Rejected(Exception):
 
 
 def channel_options(max_message_bytes: int) -> list[tuple[str, int]]:
-    """Return the gRPC options that set the message limit on both directions."""
-    return [("grpc.max_send_message_length", max_message_bytes), ("grpc.max_receive_message_length", max_message_bytes)]
+    """Return the gRPC options of both sides: the message limit, and keepalive pings.
+
+    A peer that stops answering pings (a frozen or vanished server) ends the
+    connection within ``KEEPALIVE_S + KEEPALIVE_TIMEOUT_S`` even in the middle of a
+    stream that sends nothing, so no wait outlives its peer.
+    """
+    return [
+        ("grpc.max_send_message_length", max_message_bytes), ("grpc.max_receive_message_length", max_message_bytes),
+        ("grpc.keepalive_time_ms", KEEPALIVE_S * 1000), ("grpc.keepalive_timeout_ms", KEEPALIVE_TIMEOUT_S * 1000),
+        ("grpc.keepalive_permit_without_calls", 1), ("grpc.http2.max_pings_without_data", 0),
+        ("grpc.http2.min_recv_ping_interval_without_data_ms", KEEPALIVE_S * 1000 // 2),
+        ("grpc.http2.max_ping_strikes", 0),
+    ]
+
+
+KEEPALIVE_S = 10
+KEEPALIVE_TIMEOUT_S = 10
 
 
 def check_protocol(version: int, peer: str) -> None:

@@ -34,6 +34,9 @@ def run(
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(name)s %(message)s", stream=sys.stderr)
     from cvfl.vehicle.client import VehicleProcess
 
+    host, _, port = server.rpartition(":")
+    if not host or not port.isdigit():
+        raise CvflError(f"--server needs HOST:PORT, got {server!r}")
     if vehicle_id != "auto" and not vehicle_id.isdigit():
         raise CvflError(f"--vehicle-id must be a non-negative integer or 'auto', got {vehicle_id!r}")
     number = -1 if vehicle_id == "auto" else int(vehicle_id)

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from cvfl.common.config import Config, loads_config
+from cvfl.common.errors import CvflError
 from cvfl.common.memory import memory_line
 from cvfl.common.population import make_population
 from cvfl.common.task import load_task
@@ -53,6 +54,10 @@ class VehicleProcess:
             port = v2v.add_insecure_port(self.v2v_listen)
             host = self.v2v_listen.rsplit(":", 1)[0]
             address = self.v2v_advertise or f"{host}:{port}"
+            try:
+                grpc.channel_ready_future(channel).result(timeout=2.0)
+            except grpc.FutureTimeoutError:
+                log.warning("waiting for server %s (up to %.0f s)", self.server_address, self.join_timeout_s)
             reply = mec.Join(pb.JoinRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id,
                                             v2v_address=address), wait_for_ready=True, timeout=self.join_timeout_s)
             vehicle_id = reply.vehicle_id  # the server assigns it when we asked with −1
@@ -64,11 +69,30 @@ class VehicleProcess:
             v2v.start()
             session = VehicleSession(vehicle_id, config, mec, head, num_parameters)
             log.info("vehicle %d joined, V2V at %s, %d samples", vehicle_id, address, session.agent.num_samples)
-            session.follow()
+            while not session.follow():
+                self._rejoin(mec, vehicle_id, address, reply.config_toml, config.network.reconnect_s)
         finally:
             v2v.stop(grace=1.0)
             channel.close()
             log.warning(memory_line(f"vehicle {self.vehicle_id}"))
+
+
+    def _rejoin(self, mec: rpc.MecStub, vehicle_id: int, address: str, config_toml: str, reconnect_s: float) -> None:
+        """Join the same run again after the server went away; raise CvflError when it does not come back."""
+        log.warning("vehicle %d: server %s went away; rejoining for up to %.0f s", vehicle_id, self.server_address,
+                    reconnect_s)
+        try:
+            reply = mec.Join(pb.JoinRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=vehicle_id,
+                                            v2v_address=address), wait_for_ready=True, timeout=reconnect_s)
+        except grpc.RpcError as exc:
+            if exc.code() in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED):
+                raise CvflError(f"server {self.server_address} did not come back within network.reconnect_s = "
+                                f"{reconnect_s:g} s") from None
+            raise
+        if reply.config_toml != config_toml:  # the run's identity: its whole resolved configuration
+            raise CvflError(f"server {self.server_address} now runs another run (its configuration differs); "
+                            f"start this vehicle again to join it")
+        log.warning("vehicle %d rejoined the run", vehicle_id)
 
 
 class VehicleSession:
@@ -93,17 +117,23 @@ class VehicleSession:
         # torch loads its compiler stack when the first optimizer is built (~1 s): do it now, not in round 1
         torch.optim.SGD(self.model.parameters(), lr=0.1)
 
-    def follow(self) -> None:
-        """Follow the server's instruction stream until SHUTDOWN or its end."""
+    def follow(self) -> bool:
+        """Follow the server's instruction stream; return True at SHUTDOWN or its end, False if the server went away."""
         stream = self.mec.Subscribe(pb.SubscribeRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id))
-        for instruction in stream:
-            if instruction.kind == pb.Instruction.EVALUATE:
-                self._evaluate(instruction)
-            elif instruction.kind == pb.Instruction.TRAIN:
-                self._train(instruction)
-            elif instruction.kind == pb.Instruction.SHUTDOWN:
-                log.info("vehicle %d: shutdown", self.vehicle_id)
-                break
+        try:
+            for instruction in stream:
+                if instruction.kind == pb.Instruction.EVALUATE:
+                    self._evaluate(instruction)
+                elif instruction.kind == pb.Instruction.TRAIN:
+                    self._train(instruction)
+                elif instruction.kind == pb.Instruction.SHUTDOWN:
+                    log.info("vehicle %d: shutdown", self.vehicle_id)
+                    break
+        except grpc.RpcError as exc:
+            if exc.code() != grpc.StatusCode.UNAVAILABLE:
+                raise
+            return False
+        return True
 
     def _fetch(self, round_index: int, version: int) -> np.ndarray:
         chunks = self.mec.FetchModel(pb.FetchModelRequest(protocol_version=PROTOCOL_VERSION, round=round_index,
