@@ -20,6 +20,24 @@ app = typer.Typer(
     no_args_is_help=True,
     pretty_exceptions_enable=False,
 )
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        from cvfl import __version__
+
+        print(f"cvfl {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _options(
+    version: bool = typer.Option(False, "--version", callback=_print_version, is_eager=True,
+                                 help="Print cvfl's version and exit."),
+) -> None:
+    pass
+
+
 data_app = typer.Typer(help="Data sets: download MNIST / Fashion-MNIST into the cache.", no_args_is_help=True)
 bench_app = typer.Typer(help="Benchmarks: matching solvers, scheduler, simulation overhead.", no_args_is_help=True)
 app.add_typer(data_app, name="data")

@@ -165,3 +165,40 @@ def test_time_slotted_uploads_never_overlap_on_a_resource_block():
             for (_, end), (next_start, _) in zip(intervals, intervals[1:]):
                 assert next_start >= end - 1e-9, (seed, q, intervals)
     assert heads_seen > 300 * 4  # time-slotted: more heads than the 4 RBs, so the RBs are shared
+
+
+# --- Step 5 that does not give up -------------------------------------------------------------
+
+
+class _LosingRawUploads:
+    """A fleet that loses all but the first raw update in the first ``rounds_lossy`` Step 5 rounds."""
+
+    def __init__(self, inner, rounds_lossy):
+        self.inner, self.rounds_lossy, self.raw_rounds = inner, rounds_lossy, []
+
+    def feedback(self, round_index, versions):
+        return self.inner.feedback(round_index, versions)
+
+    def execute(self, plan, versions):
+        outcome = self.inner.execute(plan, versions)
+        if plan.by_role("raw"):
+            self.raw_rounds.append(plan.round_index)
+            if len(self.raw_rounds) <= self.rounds_lossy:
+                outcome.lost += [r.sender_id for r in outcome.received[1:]]
+                del outcome.received[1:]
+        return outcome
+
+
+@pytest.mark.parametrize(("lossy", "versions", "raw_rounds"), [(1, 2, [2, 3]), (2, 2, [2, 3, 4]), (3, 1, [2, 3, 4])])
+def test_a_step_5_round_with_too_few_raw_updates_is_retried_up_to_max_attempts(lossy, versions, raw_rounds):
+    from cvfl.server.runner import build_engine, prepare_run
+    from cvfl.simulation import local_fleet
+
+    config = blobs_config("clustering.round=2", "clustering.fraction=1.0", "clustering.max_attempts=3",
+                          rounds=6, seed=1, shift=True)
+    setup = prepare_run(config)
+    fleet = _LosingRawUploads(local_fleet(config, setup), lossy)
+    history = build_engine(config, setup, fleet).run()
+    assert fleet.raw_rounds == raw_rounds  # retried each round until 2 updates came, at most 3 times
+    assert [m["round"] for m in history if m["clustering_round"]] == raw_rounds
+    assert history[-1]["n_model_versions"] == versions

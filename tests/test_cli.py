@@ -49,3 +49,10 @@ def test_networked_programs_have_complete_help(module):
 )
 def test_networked_programs_bad_input_is_one_line(module, args, message):
     assert message in one_line_error(run_cli(*args, module=module))
+
+
+def test_version_prints_the_package_version():
+    from cvfl import __version__
+
+    result = run_cli("--version")
+    assert result.returncode == 0 and result.stdout.strip() == f"cvfl {__version__}"

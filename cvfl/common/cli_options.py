@@ -12,15 +12,15 @@ from cvfl.common.choices import ALGORITHMS, DATASETS, MODELS, SCENARIOS
 from cvfl.common.config import Config, load_config
 from cvfl.common.errors import CvflError
 
-Scenario = Annotated[Optional[str], typer.Option(help=f"World: {' | '.join(SCENARIOS)} Default: freeway.")]
-Dataset = Annotated[Optional[str], typer.Option(help=f"Data set: {' | '.join(DATASETS)} Default: fmnist.")]
-Model = Annotated[Optional[str], typer.Option(help=f"Model: {' | '.join(MODELS)} Default: mlp.")]
+Scenario = Annotated[Optional[str], typer.Option(help=f"World: {' | '.join(SCENARIOS)} (default: freeway).")]
+Dataset = Annotated[Optional[str], typer.Option(help=f"Data set: {' | '.join(DATASETS)} (default: fmnist).")]
+Model = Annotated[Optional[str], typer.Option(help=f"Model: {' | '.join(MODELS)} (default: mlp).")]
 Algorithm = Annotated[Optional[str], typer.Option(
-    help=f"{' | '.join(ALGORITHMS)}, or a plug-in 'module:factory' / 'path/to/file.py:factory' Default: cvfl.")]
+    help=f"{' | '.join(ALGORITHMS)}, or a plug-in 'module:factory' / 'path/to/file.py:factory' (default: cvfl).")]
 Shift = Annotated[Optional[bool], typer.Option("--shift/--no-shift", help="Concept shift (label swaps per group).")]
-Rounds = Annotated[Optional[int], typer.Option(help="Communication rounds Default: 50..")]
-Vehicles = Annotated[Optional[int], typer.Option(help="Number of vehicles K Default: 30..")]
-Seed = Annotated[Optional[int], typer.Option(help="Seed of every random choice Default: 0..")]
+Rounds = Annotated[Optional[int], typer.Option(help="Communication rounds (default: 50).")]
+Vehicles = Annotated[Optional[int], typer.Option(help="Number of vehicles K (default: 30).")]
+Seed = Annotated[Optional[int], typer.Option(help="Seed of every random choice: python, numpy, torch (default: 0).")]
 DataDir = Annotated[Optional[Path], typer.Option(help="Directory with the IDX files of the data set.")]
 ConfigFile = Annotated[Optional[Path], typer.Option("--config", help="TOML config file (e.g. a run's config.toml).")]
 Set = Annotated[

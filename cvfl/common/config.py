@@ -99,6 +99,8 @@ class ClusteringConfig:
     linkage: str = "average"  # agglomerative linkage on cosine distances
     stall_rounds: int = 0  # > 0: also cluster when accuracy has not improved for N rounds
     stall_tolerance: float = 0.005  # improvement below this counts as a stall
+    # a Step 5 round that collected fewer than 2 raw updates is tried again next round, this many times in all
+    max_attempts: int = 3
 
 
 @dataclass
@@ -206,6 +208,7 @@ _MINIMUM = {
     ("clustering", "fraction"): (0, False),
     ("clustering", "max_clusters"): (1, True),
     ("clustering", "stall_rounds"): (0, True),
+    ("clustering", "max_attempts"): (1, True),
     ("clustering", "stall_tolerance"): (0, True),
     ("training", "local_epochs"): (1, True),
     ("training", "batch_size"): (1, True),

@@ -34,7 +34,8 @@ class CvflState(AlgorithmState):
     """The model versions, and whether (and when) Step 5 has run or is due."""
 
     clustered: bool = False
-    cluster_next_round: bool = False  # Step 5 is due: the accuracy stalled, or a raw round collected nothing
+    cluster_next_round: bool = False  # Step 5 is due: the accuracy stalled, or a raw round collected too little
+    clustering_attempts: int = 0  # Step 5 rounds run so far
     accuracy_history: tuple[float, ...] = ()  # mean local accuracy after each round
 
 
@@ -198,16 +199,19 @@ class Cvfl:
 
     def aggregate(self, state: CvflState, info: PlanInfo, outcome: RoundOutcome) -> CvflState:
         updates = [r.update for r in outcome.received]
-        if not updates:
-            # a Step 5 round that collected nothing is tried again next round
-            return replace(state, cluster_next_round=info.clustering_round or state.cluster_next_round)
         if not info.clustering_round:
+            if not updates:
+                return state
             merged = apply_updates(dict(enumerate(state.versions)), updates)  # eq. 1, per model version
             return replace(state, versions=tuple(merged[v] for v in range(len(state.versions))))
-        state = replace(state, clustered=True, cluster_next_round=False)
+        state = replace(state, clustering_attempts=state.clustering_attempts + 1)
         if len(updates) < 2:
-            # Too few raw updates to compare: keep training the one model.
-            return replace(state, versions=(apply_updates({0: state.versions[0]}, updates)[0],))
+            if updates:  # a lone raw update still moves the one model
+                state = replace(state, versions=(apply_updates({0: state.versions[0]}, updates)[0],))
+            # Too few raw updates to compare: Step 5 again next round, up to clustering.max_attempts
+            gave_up = state.clustering_attempts >= self.config.clustering.max_attempts
+            return replace(state, clustered=gave_up, cluster_next_round=not gave_up)
+        state = replace(state, clustered=True, cluster_next_round=False)
         labels = clustering.cluster_updates(
             np.stack([u.delta for u in updates]), self.config.clustering.max_clusters, self.config.clustering.linkage
         )
