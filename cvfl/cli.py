@@ -121,9 +121,17 @@ def launch(
         locate_dataset(cfg.run.dataset, cfg.run.data_dir or None)
     label = f"launch · {cfg.run.vehicles} vehicles · {cfg.run.algorithm} · {cfg.run.scenario}"
     with _progress(quiet) as progress:
-        bar = progress.add_task(label, total=cfg.run.rounds, acc="-", heads="-", part="-")
+        # the phases first: processes starting, vehicles joining; then the rounds
+        bar = progress.add_task(f"starting {cfg.run.vehicles} vehicles", total=cfg.run.rounds, acc="-", heads="-",
+                                part="-")
+        joined: set[int] = set()
 
         def on_event(event: dict) -> None:
+            if event["event"] == "joined" and len(joined) < cfg.run.vehicles:
+                joined.add(event["vehicle"])
+                progress.update(bar, description=f"joined {len(joined)}/{cfg.run.vehicles}")
+            elif event["event"] == "started":
+                progress.update(bar, description=label)
             if event["event"] == "round":
                 m = event["metrics"]
                 progress.update(bar, advance=1, acc=f"{m['test_accuracy']:.3f}", heads=m["n_cluster_heads"],
@@ -158,6 +166,25 @@ def print_key_values(title: str, values: dict, header: str = "measure", digits: 
 def print_summary(summary: dict, out: Path, title: str = "cvfl simulate") -> None:
     print_key_values(f"{title} — summary", summary, header="metric", digits=4)
     out_console.print(f"outputs in {out}/ (config.toml, metrics.jsonl, summary.json)")
+
+
+@app.command()
+def status(run_dir: Path = typer.Argument(..., help="A run's output directory (--out).")) -> None:
+    """Say where a run stands, live or dead: running, finished, or stopped at a round (resumable)."""
+    from cvfl.run_status import run_status
+
+    print_key_values(f"cvfl status — {run_dir}", run_status(run_dir), header="field", digits=4)
+
+
+@app.command()
+def plot(
+    run_dirs: list[Path] = typer.Argument(..., help="Output directories of runs (--out of simulate, launch, cvfl-server)."),
+    out: Path = typer.Option(Path("runs/plot.png"), help="The PNG to write."),
+) -> None:
+    """Draw test accuracy, participants and lost updates per round of single runs, as one PNG."""
+    from cvfl.run_plot import plot_runs
+
+    out_console.print(f"wrote {plot_runs(run_dirs, out)}")
 
 
 @data_app.command("download")

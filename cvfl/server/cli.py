@@ -11,6 +11,7 @@ import json
 import logging
 import sys
 import threading
+import time
 from pathlib import Path
 
 import typer
@@ -60,6 +61,7 @@ def _serve(cfg, listen: str, outputs, events: bool) -> None:
     from cvfl.server.runner import build_engine, prepare_run, run_engine
     from cvfl.server.service import RemoteFleet, serve as start
 
+    started = time.perf_counter()
     out = outputs.directory
     setup = prepare_run(cfg)
     emit = _emitter(events)
@@ -83,9 +85,15 @@ def _serve(cfg, listen: str, outputs, events: bool) -> None:
         joined = fleet.wait_for_vehicles(cfg.run.vehicles, cfg.network.join_timeout_s)
         if not joined:
             raise CvflError(f"no vehicle joined within network.join_timeout_s = {cfg.network.join_timeout_s} s")
-        emit({"event": "started", "vehicles": len(joined)}, f"{len(joined)} vehicles connected; starting")
+        if len(joined) < cfg.run.vehicles:
+            logging.getLogger("cvfl.server").warning(
+                "starting short of vehicles: %d of %d joined within network.join_timeout_s = %g s",
+                len(joined), cfg.run.vehicles, cfg.network.join_timeout_s)
+        emit({"event": "started", "vehicles": len(joined)},
+             f"{len(joined)} of {cfg.run.vehicles} vehicles connected; starting")
         engine = build_engine(cfg, setup, fleet)
-        history, summary = run_engine(engine, cfg, outputs, lambda m: emit(
+        history, summary = run_engine(engine, cfg, outputs, started=started, vehicles_joined=len(joined),
+                                      on_round=lambda m: emit(
             {"event": "round", "metrics": m},
             f"round {m['round']}/{cfg.run.rounds}: test_accuracy {m['test_accuracy']:.4f}, heads {m['n_cluster_heads']}, "
             f"participants {m['n_participants']}, lost {m['n_lost']}"))

@@ -103,7 +103,8 @@ def build_engine(config: Config, setup: RunSetup, fleet: Fleet) -> RoundEngine:
                        setup.evaluator)
 
 
-def summarize(history: Sequence[dict], wall_seconds: float) -> dict:
+def summarize(history: Sequence[dict], wall_seconds: float, vehicles_joined: int | None = None,
+              vehicles_requested: int | None = None) -> dict:
     """Return the run summary: final and best accuracy, mean heads and participants, wall time."""
     accuracy = [m["test_accuracy"] for m in history]
     return {
@@ -115,21 +116,27 @@ def summarize(history: Sequence[dict], wall_seconds: float) -> dict:
         "mean_n_participants": float(np.mean([m["n_participants"] for m in history])) if history else 0.0,
         "total_n_lost": int(sum(m["n_lost"] for m in history)),
         "final_n_model_versions": history[-1]["n_model_versions"] if history else 0,
-        "wall_seconds": wall_seconds,
+        "wall_seconds": wall_seconds,  # the whole run, start-up and waits included
+        "round_wall_seconds": float(sum(m.get("wall_seconds", 0.0) for m in history)),  # the rounds alone
+        "vehicles_requested": vehicles_requested,
+        "vehicles_joined": vehicles_joined,
     }
 
 
 def run_engine(
     engine: RoundEngine, config: Config, outputs: RunOutputs | None = None,
-    on_round: Callable[[dict], None] | None = None,
+    on_round: Callable[[dict], None] | None = None, started: float | None = None,
+    vehicles_joined: int | None = None,
 ) -> tuple[list[dict], dict]:
     """Run ``engine`` to the end; return (metrics per round, summary), written to ``outputs`` when given.
 
     ``outputs`` must be open (:meth:`RunOutputs.open`); a resumed one continues
     from its checkpoint, and the history returned includes the rounds run before.
     After every round its metrics line and then the checkpoint are written.
+    ``started`` (``time.perf_counter()``) is when the run began, if before this call;
+    ``vehicles_joined`` how many vehicles took part (all of them in-process).
     """
-    started = time.perf_counter()
+    started = time.perf_counter() if started is None else started
     first_round, previous = 1, []
     if outputs is not None:
         if outputs.checkpoint is not None:
@@ -144,7 +151,11 @@ def run_engine(
             on_round(metrics)
 
     history = previous + engine.run(record, first_round=first_round)
-    summary = summarize(history, time.perf_counter() - started) | {"resumed_from_round": first_round - 1}
+    joined = config.run.vehicles if vehicles_joined is None else vehicles_joined
+    summary = summarize(history, time.perf_counter() - started, joined, config.run.vehicles) | {
+        "vehicles_lost": int(engine.fleet.vehicles_lost()) if hasattr(engine.fleet, "vehicles_lost") else 0,
+        "resumed_from_round": first_round - 1,
+    }
     if outputs is not None:
         outputs.write_atomic("summary.json", json.dumps(summary, indent=2) + "\n")
     return history, summary

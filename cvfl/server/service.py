@@ -254,6 +254,11 @@ class RemoteFleet:
             self._cond.wait_for(lambda: len(self._connected()) >= count, timeout=timeout_s)
             return self._connected()
 
+    def vehicles_lost(self) -> int:
+        """Return how many joined vehicles are not connected now (died, or went away, and did not come back)."""
+        with self._cond:
+            return sum(1 for link in self.links.values() if not link.connected)
+
     def _connected(self) -> list[int]:
         return sorted(k for k, link in self.links.items() if link.connected)
 

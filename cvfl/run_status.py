@@ -1,0 +1,67 @@
+"""``cvfl status RUN_DIR``: where a run stands, live or dead, read from its output directory alone."""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import json
+from pathlib import Path
+
+from cvfl.common.config import load_config
+from cvfl.common.errors import CvflError
+from cvfl.server.checkpoint import load_checkpoint
+
+
+def run_status(directory: str | Path) -> dict:
+    """Return a run's state: running (and its pid), finished, or stopped at a round (resumable), and its last round."""
+    out = Path(directory)
+    if not (out / "config.toml").is_file():
+        raise CvflError(f"{out} holds no run (no config.toml)")
+    config = load_config(out / "config.toml")
+    rounds = _whole_lines(out / "metrics.jsonl")
+    checkpoint = load_checkpoint(out)
+    holder = _lock_holder(out / ".lock")
+    if holder is not None:
+        state = f"running (pid {holder})"
+    elif (out / "summary.json").is_file() and len(rounds) == config.run.rounds:
+        state = "finished"
+    elif checkpoint is not None:
+        state = f"stopped after round {checkpoint.round_index}: `--resume` continues it"
+    else:
+        state = "stopped before its first round"
+    last = rounds[-1] if rounds else {}
+    return {
+        "run": str(out),
+        "state": state,
+        "algorithm": config.run.algorithm,
+        "rounds": f"{len(rounds)} of {config.run.rounds}",
+        "checkpointed_round": checkpoint.round_index if checkpoint is not None else 0,
+        "last_test_accuracy": last.get("test_accuracy"),
+        "last_n_participants": last.get("n_participants"),
+        "last_n_lost": last.get("n_lost"),
+        "model_versions": last.get("n_model_versions"),
+    }
+
+
+def _whole_lines(path: Path) -> list[dict]:
+    rows = []
+    for line in path.read_text().splitlines() if path.is_file() else []:
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            break  # a line cut by a crash
+    return rows
+
+
+def _lock_holder(path: Path) -> str | None:
+    """Return the pid written in a lock file some process holds, or None if nobody holds it."""
+    if not path.is_file():
+        return None
+    with open(path) as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except OSError as exc:
+            if exc.errno in (errno.EAGAIN, errno.EACCES):
+                return handle.read().strip() or "unknown"
+            raise
+        return None
