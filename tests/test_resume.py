@@ -167,12 +167,12 @@ def test_a_killed_server_resumes_to_the_uninterrupted_run(tmp_path):
             pass
         while not (server.out / "checkpoint.npz").exists():
             time.sleep(0.01)
-        server.process.send_signal(signal.SIGKILL)
-        server.process.wait()
-        for vehicle in server.vehicles:  # without their server the vehicles end (they do not yet reconnect)
-            vehicle.wait(timeout=60)
+        for process in [server.process, *server.vehicles]:  # the whole fleet goes down: a power cut
+            process.send_signal(signal.SIGKILL)
+            process.wait()
     finally:
         server.stop()
+    # a new server on another port, new vehicle processes: they join the resumed run like any run
     with CvflServer(config, tmp_path, server_args=["--resume"]) as resumed:
         for _ in range(config.run.vehicles):
             resumed.start_vehicle()

@@ -81,14 +81,23 @@ class VehicleProcess:
         """Join the same run again after the server went away; raise CvflError when it does not come back."""
         log.warning("vehicle %d: server %s went away; rejoining for up to %.0f s", vehicle_id, self.server_address,
                     reconnect_s)
-        try:
-            reply = mec.Join(pb.JoinRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=vehicle_id,
-                                            v2v_address=address), wait_for_ready=True, timeout=reconnect_s)
-        except grpc.RpcError as exc:
-            if exc.code() in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED):
-                raise CvflError(f"server {self.server_address} did not come back within network.reconnect_s = "
-                                f"{reconnect_s:g} s") from None
-            raise
+        deadline, pause_s = time.monotonic() + reconnect_s, 0.5
+        while True:
+            remaining_s = deadline - time.monotonic()
+            try:
+                # wait_for_ready waits for a connection; a call cut by a dying server fails anyway: retry it
+                reply = mec.Join(pb.JoinRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=vehicle_id,
+                                                v2v_address=address), wait_for_ready=True, timeout=max(remaining_s, 0.0))
+                break
+            except grpc.RpcError as exc:
+                gone = exc.code() in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
+                if not gone:
+                    raise
+                if time.monotonic() + pause_s >= deadline:
+                    raise CvflError(f"server {self.server_address} did not come back within network.reconnect_s = "
+                                    f"{reconnect_s:g} s") from None
+                time.sleep(pause_s)
+                pause_s = min(2 * pause_s, 5.0)
         if reply.config_toml != config_toml:  # the run's identity: its whole resolved configuration
             raise CvflError(f"server {self.server_address} now runs another run (its configuration differs); "
                             f"start this vehicle again to join it")
