@@ -182,10 +182,10 @@ def test_a_killed_server_resumes_to_the_uninterrupted_run(tmp_path):
         assert_same_metrics(resumed.metrics(), uninterrupted)
 
 
-@pytest.mark.parametrize("kill_after", [2, 4])
+@pytest.mark.parametrize("kill_after", [2, 4, 6])
 def test_vehicles_ride_out_a_server_restart(tmp_path, kill_after):
     config = blobs_config("world.mobility=continuous", "clustering.round=3", "clustering.fraction=1.0",
-                          vehicles=6, rounds=6, seed=13, shift=True)
+                          vehicles=6, rounds=8, seed=13, shift=True)
     uninterrupted, _ = run_simulation(config)
     first = CvflServer(config, tmp_path)
     vehicles = [first.start_vehicle(vehicle_id=k) for k in range(config.run.vehicles)]
@@ -238,3 +238,17 @@ def test_a_second_server_on_the_same_out_is_refused_before_it_listens(tmp_path, 
     third = run_cli("--listen", "127.0.0.1:0", "--config", str(tmp_path / "config.toml"), "--out", str(read_only),
                     module="cvfl.server.cli")
     assert "cannot write to the output directory" in one_line_error(third) and "listening" not in third.stdout
+
+
+def test_a_server_frozen_for_less_than_reconnect_s_finishes_its_run(tmp_path):
+    config = blobs_config("network.reconnect_s=60", vehicles=4, rounds=4, seed=3)
+    uninterrupted, _ = run_simulation(config)
+    with CvflServer(config, tmp_path) as server:
+        vehicles = [server.start_vehicle(vehicle_id=k) for k in range(config.run.vehicles)]
+        assert server.next("round")["metrics"]["round"] == 1
+        server.process.send_signal(signal.SIGSTOP)
+        time.sleep(5)
+        server.process.send_signal(signal.SIGCONT)
+        server.next("done")
+        assert server.process.wait(timeout=60) == 0 and all(v.wait(timeout=60) == 0 for v in vehicles)
+        assert_same_metrics(server.metrics(), uninterrupted)
