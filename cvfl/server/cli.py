@@ -93,7 +93,7 @@ def _serve(cfg, listen: str, outputs, events: bool) -> None:
              f"{len(joined)} of {cfg.run.vehicles} vehicles connected; starting")
         engine = build_engine(cfg, setup, fleet)
         history, summary = run_engine(engine, cfg, outputs, started=started, vehicles_joined=len(joined),
-                                      on_round=lambda m: emit(
+                                      vehicles_lost=fleet.vehicles_lost, on_round=lambda m: emit(
             {"event": "round", "metrics": m},
             f"round {m['round']}/{cfg.run.rounds}: test_accuracy {m['test_accuracy']:.4f}, heads {m['n_cluster_heads']}, "
             f"participants {m['n_participants']}, lost {m['n_lost']}"))

@@ -126,7 +126,7 @@ def summarize(history: Sequence[dict], wall_seconds: float, vehicles_joined: int
 def run_engine(
     engine: RoundEngine, config: Config, outputs: RunOutputs | None = None,
     on_round: Callable[[dict], None] | None = None, started: float | None = None,
-    vehicles_joined: int | None = None,
+    vehicles_joined: int | None = None, vehicles_lost: Callable[[], int] | None = None,
 ) -> tuple[list[dict], dict]:
     """Run ``engine`` to the end; return (metrics per round, summary), written to ``outputs`` when given.
 
@@ -134,7 +134,8 @@ def run_engine(
     from its checkpoint, and the history returned includes the rounds run before.
     After every round its metrics line and then the checkpoint are written.
     ``started`` (``time.perf_counter()``) is when the run began, if before this call;
-    ``vehicles_joined`` how many vehicles took part (all of them in-process).
+    ``vehicles_joined`` how many vehicles took part (all of them in-process), and
+    ``vehicles_lost`` says at the end how many of them went away (none in-process).
     """
     started = time.perf_counter() if started is None else started
     first_round, previous = 1, []
@@ -153,7 +154,7 @@ def run_engine(
     history = previous + engine.run(record, first_round=first_round)
     joined = config.run.vehicles if vehicles_joined is None else vehicles_joined
     summary = summarize(history, time.perf_counter() - started, joined, config.run.vehicles) | {
-        "vehicles_lost": int(engine.fleet.vehicles_lost()) if hasattr(engine.fleet, "vehicles_lost") else 0,
+        "vehicles_lost": int(vehicles_lost()) if vehicles_lost is not None else 0,
         "resumed_from_round": first_round - 1,
     }
     if outputs is not None:
