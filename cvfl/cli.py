@@ -187,6 +187,48 @@ def plot(
     out_console.print(f"wrote {plot_runs(run_dirs, out)}")
 
 
+@app.command()
+def certs(
+    directory: Path = typer.Argument(..., help="The PKI directory (created with mode 0700 if missing)."),
+    vehicles: Optional[int] = typer.Option(None, help="Create: a new CA, the server's certificate, vehicles 0..N-1's."),
+    server_name: Optional[list[str]] = typer.Option(
+        None, help="With --vehicles: a DNS name or IP address the server is reached by (repeatable; "
+                   "localhost, 127.0.0.1 and ::1 always)."),
+    add: Optional[int] = typer.Option(None, help="Issue N more vehicle certificates from the directory's CA."),
+    revoke: Optional[list[int]] = typer.Option(None, help="Put vehicle I's certificate on crl.pem (repeatable)."),
+    days: int = typer.Option(3650, help="Validity of new certificates in days."),
+) -> None:
+    """Write the certificates of mutual TLS: a CA, the server's, one per vehicle, and a CRL.
+
+    A vehicle's identity is the URI SAN cvfl:vehicle:<i> of its certificate, vehicle-<i>.crt.
+
+    Hand a vehicle ca.crt, crl.pem and its vehicle-<i>.crt/.key; the server ca.crt, crl.pem and server.crt/.key.
+
+    Only ca.key must stay with the operator: it issues and revokes.
+    """
+    from cvfl.common import pki
+
+    if sum(mode is not None for mode in (vehicles, add, revoke)) != 1:
+        raise CvflError("give exactly one of --vehicles N (create), --add N or --revoke I: cvfl certs DIR --vehicles 3")
+    if server_name and vehicles is None:
+        raise CvflError("--server-name goes with --vehicles: the server's certificate is written when the PKI is created")
+
+    def span(ids: list[int]) -> str:
+        return f"vehicle-{ids[0]}" + (f"..{ids[-1]}" if len(ids) > 1 else "") + ".crt/.key"
+
+    if vehicles is not None:
+        pki.create(directory, vehicles, server_name or (), days)
+        print(f"wrote ca.crt/.key, server.crt/.key, {span(list(range(vehicles)))}, crl.pem to {directory}")
+    elif add is not None:
+        print(f"wrote {span(pki.add(directory, add, days))} to {directory} (same CA)")
+    else:
+        if missing := [i for i in revoke if not pki.vehicle_files(directory, i).cert.is_file()]:
+            raise CvflError(f"no vehicle-{missing[0]}.crt in {directory}: nothing revoked")  # all or none
+        for vehicle_id in revoke:
+            pki.revoke(directory, vehicle_id)
+        print(f"revoked {', '.join(f'vehicle-{i}' for i in revoke)} in {directory / 'crl.pem'}")
+
+
 @data_app.command("download")
 def data_download(
     name: str = typer.Argument(..., help=f"Data set: {' | '.join(DATASETS)}"),

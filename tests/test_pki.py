@@ -1,4 +1,4 @@
-"""The PKI of mutual TLS (cvfl.common.pki): the files, the certificates' contents, real TLS."""
+"""The PKI of mutual TLS (cvfl.common.pki, ``cvfl certs``): the files, the certificates' contents, real TLS."""
 
 from __future__ import annotations
 
@@ -18,6 +18,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from cvfl.common import pki
 from cvfl.common.errors import CvflError
+from tests.conftest import one_line_error, run_cli
 
 CALL_TIMEOUT_S = 10
 
@@ -292,3 +293,62 @@ def test_a_heads_v2v_service_is_verified_by_its_vehicle_host_name(pki_dir, tls_s
         with pytest.raises(grpc.RpcError) as refused:
             call_who(port, *member, target_name=target_name)
         assert refused.value.code() == grpc.StatusCode.UNAVAILABLE
+
+
+# --- cvfl certs ------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_cli_creates_adds_and_revokes(tmp_path):
+    directory = tmp_path / "pki"
+    result = run_cli("certs", str(directory), "--vehicles", "3", "--server-name", "mec.local",
+                     "--server-name", "10.1.2.3")
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip().splitlines() == [
+        f"wrote ca.crt/.key, server.crt/.key, vehicle-0..2.crt/.key, crl.pem to {directory}"]
+    sans = extension(load(directory / "server.crt"), x509.SubjectAlternativeName)
+    assert "mec.local" in sans.get_values_for_type(x509.DNSName)
+    assert ipaddress.ip_address("10.1.2.3") in sans.get_values_for_type(x509.IPAddress)
+
+    result = run_cli("certs", str(directory), "--add", "2")
+    assert result.returncode == 0, result.stderr
+    assert "vehicle-3..4.crt/.key" in result.stdout
+    assert pki.vehicle_id_of((directory / "vehicle-4.crt").read_bytes()) == 4
+
+    result = run_cli("certs", str(directory), "--revoke", "1", "--revoke", "4")
+    assert result.returncode == 0, result.stderr
+    serials = {pki.serial_of((directory / f"vehicle-{i}.crt").read_bytes()) for i in (1, 4)}
+    assert pki.revoked_serials((directory / "ca.crt").read_bytes(), directory / "crl.pem") == serials
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("args, message", [
+    ([], "exactly one of --vehicles"),
+    (["--vehicles", "2", "--add", "1"], "exactly one of --vehicles"),
+    (["--add", "1", "--revoke", "0"], "exactly one of --vehicles"),
+    (["--add", "1", "--server-name", "x.example"], "--server-name goes with --vehicles"),
+    (["--vehicles", "0"], "--vehicles"),
+    (["--vehicles", "2"], "use --add/--revoke, or a new directory"),
+    (["--revoke", "9"], "vehicle-9"),
+    (["--revoke", "0", "--revoke", "9"], "vehicle-9"),  # all or none: vehicle 0 stays valid
+])
+def test_cli_bad_input_is_one_line_and_changes_nothing(pki_dir, args, message):
+    before = {path.name: path.read_bytes() for path in pki_dir.iterdir()}
+    result = run_cli("certs", str(pki_dir), *args)
+    assert result.returncode == 2
+    assert message in one_line_error(result)
+    assert {path.name: path.read_bytes() for path in pki_dir.iterdir()} == before
+
+
+@pytest.mark.slow
+def test_cli_add_to_a_missing_directory_is_one_line(tmp_path):
+    result = run_cli("certs", str(tmp_path / "missing"), "--add", "1")
+    assert result.returncode == 2
+    assert "no such directory" in one_line_error(result)
+
+
+@pytest.mark.slow
+def test_cli_help_names_the_identity_and_the_secret():
+    result = run_cli("certs", "--help")
+    assert result.returncode == 0
+    assert "cvfl:vehicle:<i>" in result.stdout and "ca.key" in result.stdout
