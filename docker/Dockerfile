@@ -48,9 +48,11 @@ COPY cvfl/ cvfl/
 RUN pip install --no-deps . \
     && useradd --create-home --uid 10001 --user-group cvfl \
     && mkdir -p /runs /data \
-    && chown cvfl:cvfl /runs
+    && chown cvfl:cvfl /runs \
+    && install -d -m 0700 -o cvfl -g cvfl /pki
 
-# Runs write under /runs: a named volume mounted there starts with this owner.
+# Runs write under /runs, `cvfl certs` under /pki (compose.yaml): a named volume mounted
+# there starts with this owner (and /pki's mode 0700, the keys' directory).
 WORKDIR /runs
 USER cvfl
 
@@ -64,5 +66,5 @@ ENV CVFL_HEALTH_PORT=50051
 HEALTHCHECK --interval=5s --timeout=3s --start-period=60s --retries=3 \
     CMD ["python", "-c", "import os, socket; p = os.environ.get('CVFL_HEALTH_PORT', ''); socket.create_connection(('127.0.0.1', int(p)), 2).close() if p else os.kill(1, 0)"]
 
-# One image, two entry points: compose.yaml runs `cvfl-server ...` or `cvfl-vehicle ...`.
+# One image, three entry points: compose.yaml runs `cvfl certs ...`, `cvfl-server ...` or `cvfl-vehicle ...`.
 CMD ["cvfl-server", "--help"]

@@ -1,9 +1,10 @@
 """docker/: the Dockerfile and compose files are well-formed and agree with the programs they run.
 
 No Docker engine is needed: the files are parsed, their commands are parsed by the
-real ``cvfl-server`` / ``cvfl-vehicle`` command-line parsers, the configuration they
-mount is loaded, and — where a Docker Compose v2 CLI exists — ``docker compose config``
-validates them offline.
+real ``cvfl certs`` / ``cvfl-server`` / ``cvfl-vehicle`` command-line parsers, the
+configuration they mount is loaded, the ``certs`` service's script is run against a
+directory of this machine, and — where a Docker Compose v2 CLI exists — ``docker
+compose config`` validates them offline.
 """
 
 from __future__ import annotations
@@ -125,11 +126,62 @@ def compose_model(files=BASE, env: dict[str, str] | None = None, profiles=("host
 
 
 def parse_cli(argv: list[str]) -> dict:
-    """Return the parameters the real program would get from ``argv`` (raises on an unknown flag)."""
+    """Return the parameters the real program would get from ``argv`` (raises on an unknown flag).
+
+    For a program of subcommands (``cvfl certs DIR ...``): the subcommand's parameters.
+    """
     program, *args = argv
     assert program in SCRIPTS, f"{program!r} is no console script of pyproject.toml ({', '.join(SCRIPTS)})"
     module = __import__(SCRIPTS[program].split(":")[0], fromlist=["app"])
-    return get_command(module.app).make_context(program, args).params
+    command, name = get_command(module.app), program
+    while hasattr(command, "list_commands"):  # a group (typer's vendored click: no isinstance)
+        assert args, f"{name} needs a subcommand"
+        subcommand, *args = args
+        command, name = command.get_command(command.context_class(command), subcommand), f"{name} {subcommand}"
+        assert command is not None, f"{name}: no such command"
+    return command.make_context(name, args).params
+
+
+_SHELL_CONTROL = {";", "&&", "||", "|", "(", ")", ");", "if", "then", "elif", "else", "fi", "[", "]"}
+
+
+def shell_invocations(service: dict, program: str) -> list[list[str]]:
+    """Return the ``program ...`` command lines of a service's ``sh -c`` script, ``$...`` words replaced by 1.
+
+    Enough shell for the certs service: its commands are separated by ``;``, ``&&``,
+    ``||`` and the keywords of ``if``; a word the shell expands (``"$((N - have))"``) is
+    a count there, and 1 stands in for it.
+    """
+    shell, flag, script = service["command"]
+    assert (shell, flag) == ("sh", "-c"), service["command"]
+    lexer = shlex.shlex(script, posix=True, punctuation_chars=True)
+    lexer.whitespace_split = True
+    invocations, current = [], []
+    for word in [*lexer, ";"]:
+        if word in _SHELL_CONTROL:
+            if current[:1] == [program]:
+                invocations.append(current)
+            current = []
+        else:
+            current.append("1" if word.startswith("$") else word)
+    return invocations
+
+
+def certs_commands(model: dict) -> dict[str, dict]:
+    """Return the ``cvfl certs`` calls of the certs service by mode (``create``, ``add``), as the real parser reads them."""
+    calls = {}
+    for argv in shell_invocations(model["services"]["certs"], "cvfl"):
+        assert argv[1] == "certs", argv
+        params = parse_cli(argv)
+        mode = "create" if params["vehicles"] is not None else "add" if params["add"] is not None else "other"
+        assert mode not in calls, f"two {mode} calls of cvfl certs: {argv}"
+        calls[mode] = params
+    return calls
+
+
+def cvfl_services(model: dict) -> dict[str, dict]:
+    """Return the services that run a program of the package directly (all but the certs service's script)."""
+    return {name: s for name, s in model["services"].items() if s["command"][0] in SCRIPTS}
 
 
 def volume_targets(service: dict) -> dict[str, dict]:
@@ -183,6 +235,9 @@ def test_the_commented_examples_of_env_example_are_valid_settings(tmp_path):
     active, examples = env_example()
     for variable, value in examples.items():
         model = compose_model(SHIFT, active | {variable: value})
+        for service in cvfl_services(model).values():
+            parse_cli(service["command"])
+        certs_commands(model)
         params = parse_cli(model["services"]["server"]["command"])
         resolve_server_config(params, model, tmp_path)
 
@@ -196,8 +251,9 @@ def resolve_server_config(params: dict, model: dict, tmp_path: Path):
     (mounted,) = [c for c in server["configs"] if c["target"] == str(params["config"])]
     config_file = tmp_path / "config.toml"
     config_file.write_text(model["configs"][mounted["source"]]["content"])
-    options = {k: v for k, v in params.items() if k not in ("listen", "out", "resume", "force", "events", "log_level", "config", "set_",
-                                                            "data_dir", "time_scale")}
+    not_config = ("listen", "out", "resume", "force", "events", "log_level", "config", "set_", "data_dir", "time_scale",
+                  "tls_dir", "tls_ca", "tls_cert", "tls_key", "tls_crl", "insecure")  # where and how it serves
+    options = {k: v for k, v in params.items() if k not in not_config}
     # the data set is mounted at --data-dir in the container; here the host's copy stands in
     data_dir = DEBIAN_FASHION_MNIST_DIR if DEBIAN_FASHION_MNIST_DIR.is_dir() else None
     return opt.resolve(config_file, list(params["set_"]), data_dir, time_scale=params["time_scale"], **options)
@@ -206,8 +262,10 @@ def resolve_server_config(params: dict, model: dict, tmp_path: Path):
 @pytest.mark.parametrize("files", [BASE, SHIFT], ids=["demo", "shift"])
 def test_every_command_and_flag_exists_and_the_server_config_resolves(files, tmp_path):
     model = compose_model(files)
-    assert {"server", "vehicle", "vehicle-host"} <= set(model["services"])
-    for name, service in model["services"].items():
+    assert {"certs", "server", "vehicle", "vehicle-host"} <= set(model["services"])
+    assert set(model["services"]) - set(cvfl_services(model)) == {"certs"}  # the one shell script
+    assert set(certs_commands(model)) == {"create", "add"}
+    for name, service in cvfl_services(model).items():
         params = parse_cli(service["command"])
         if service["command"][0] == "cvfl-vehicle":
             assert params["vehicle_id"] == "auto", f"{name}: replicas need --vehicle-id auto"
@@ -263,6 +321,100 @@ def test_addresses_ports_and_mounts_agree_across_services_and_the_image():
     assert runs["source"] in model["volumes"] and Path(server_params["out"]).parent == Path("/runs")
     assert {c["target"] for c in server["configs"]} == {str(server_params["config"])}
     assert vehicle["depends_on"]["server"]["condition"] == "service_healthy"
+
+
+# --- mutual TLS ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("files", [BASE, SHIFT], ids=["demo", "shift"])
+def test_the_certs_service_writes_the_pki_the_server_and_vehicles_read_with_tls_dir(files):
+    model = compose_model(files)
+    services = model["services"]
+    calls = certs_commands(model)
+    pki = str(calls["create"]["directory"])
+    assert str(calls["add"]["directory"]) == pki
+    assert calls["create"]["vehicles"] == int(services["vehicle"]["deploy"]["replicas"]) == int(env_example()[0]["VEHICLES"])
+    # the server's certificate names the host the vehicles call it by
+    vehicle_params = parse_cli(services["vehicle"]["command"])
+    assert vehicle_params["server"].rsplit(":", 1)[0] in calls["create"]["server_name"]
+    # only the certs service writes the volume, and it reaches no network
+    written = volume_targets(services["certs"])[pki]
+    assert not written["read_only"] and written["source"] in model["volumes"]
+    assert services["certs"]["network_mode"] == "none"
+    assert services["server"]["depends_on"]["certs"]["condition"] == "service_completed_successfully"
+    for name in ("server", "vehicle", "vehicle-host"):
+        params = parse_cli(services[name]["command"])
+        assert params["tls_dir"] is not None and not params["insecure"], name
+        assert (params["tls_ca"], params["tls_cert"], params["tls_key"]) == (None, None, None), name
+        mount = volume_targets(services[name])[str(params["tls_dir"])]
+        assert mount["read_only"], f"{name} mounts its PKI writable"
+        if name == "vehicle-host":  # another machine: its own share, filled by hand, never the CA's volume
+            assert mount["source"] != written["source"] and model["volumes"][mount["source"]]["external"]
+        else:
+            assert mount["source"] == written["source"], name
+    assert parse_cli(services["vehicle-host"]["command"])["vehicle_id"] == "auto"
+
+
+def test_nothing_runs_in_plaintext_by_default_and_tls_args_is_the_one_switch():
+    active, examples = env_example()
+    for files in (BASE, SHIFT):
+        for env in (active, {}):  # with .env.example, and with the compose files' own defaults
+            model = compose_model(files, env)
+            assert "--insecure" not in json.dumps(model["services"]), (files, env)
+            for name, service in cvfl_services(model).items():
+                assert not parse_cli(service["command"])["insecure"], name
+    # the opt-out .env.example documents: every program in plaintext, none also given TLS files
+    assert examples["TLS_ARGS"] == "--insecure"
+    model = compose_model(SHIFT, active | {"TLS_ARGS": "--insecure"})
+    for name, service in cvfl_services(model).items():
+        p = parse_cli(service["command"])
+        assert p["insecure"], name
+        assert opt.tls_material(p["tls_dir"], p["tls_ca"], p["tls_cert"], p["tls_key"], p["tls_crl"], p["insecure"],
+                                server=name == "server") is None, name
+
+
+@pytest.mark.slow  # runs cvfl certs four times
+def test_the_certs_script_creates_the_pki_once_then_only_adds_vehicles(tmp_path):
+    from cryptography import x509
+
+    assert shutil.which("cvfl"), "cvfl is not on PATH: is the package installed?"
+
+    def run_certs(pki: Path, **env: str) -> None:
+        model = compose_model(BASE, env_example()[0] | env)
+        (target,) = volume_targets(model["services"]["certs"])
+        shell, flag, script = model["services"]["certs"]["command"]
+        subprocess.run([shell, flag, script.replace(target, str(pki))], check=True, capture_output=True, text=True)
+
+    def files(pki: Path) -> dict[str, bytes]:
+        return {p.name: p.read_bytes() for p in pki.iterdir()}
+
+    pki = tmp_path / "pki"
+    pki.mkdir(mode=0o700)  # the image's /pki, the empty volume's first content
+    run_certs(pki, VEHICLES="3", CERTS_ARGS="--server-name mec.example.org")
+    vehicles = [f"vehicle-{i}.{e}" for i in range(3) for e in ("crt", "key")]
+    first = files(pki)
+    assert set(first) == {"ca.crt", "ca.key", "server.crt", "server.key", "crl.pem", *vehicles}
+    # what the server's and a vehicle's --tls-dir load
+    server = opt.tls_material(pki, None, None, None, None, False, server=True)
+    names = x509.load_pem_x509_certificate(server.cert).extensions.get_extension_for_class(x509.SubjectAlternativeName)
+    assert {"server", "mec.example.org", "localhost"} <= set(names.value.get_values_for_type(x509.DNSName))
+    assert opt.tls_material(pki, None, None, None, None, False, vehicle_id=2).vehicle_id == 2
+    # a second `up` keeps the PKI; one with more VEHICLES issues the new ones from the same CA
+    run_certs(pki, VEHICLES="3")
+    assert files(pki) == first
+    run_certs(pki, VEHICLES="5")
+    grown = files(pki)
+    assert set(grown) - set(first) == {"vehicle-3.crt", "vehicle-3.key", "vehicle-4.crt", "vehicle-4.key"}
+    assert {k: grown[k] for k in first if k != "crl.pem"} == {k: v for k, v in first.items() if k != "crl.pem"}
+    assert opt.tls_material(pki, None, None, None, None, False, vehicle_id=4).vehicle_id == 4
+    # a share filled by hand (no ca.key) is left alone, whatever VEHICLES says
+    share = tmp_path / "share"
+    share.mkdir(mode=0o700)
+    for name in ("ca.crt", "crl.pem", "vehicle-1.crt", "vehicle-1.key"):
+        shutil.copy2(pki / name, share / name)
+    before = files(share)
+    run_certs(share, VEHICLES="10")
+    assert files(share) == before
 
 
 @pytest.mark.slow  # runs python --help and pip install --help
@@ -486,6 +638,7 @@ def test_docker_compose_config_accepts_the_files_and_sees_the_same_commands(file
     ours = compose_model(files)
     assert set(model["services"]) == set(ours["services"])
     for name, service in model["services"].items():
-        assert service["command"] == ours["services"][name]["command"], name
+        # compose prints the model re-loadable: a literal $ of the certs script stays $$
+        assert [word.replace("$$", "$") for word in service["command"]] == ours["services"][name]["command"], name
     assert model["configs"]["cvfl-config"]["content"] == ours["configs"]["cvfl-config"]["content"]
     assert model["services"]["vehicle"]["deploy"]["replicas"] == int(env_example()[0]["VEHICLES"])
