@@ -95,7 +95,7 @@ services:
     # exits. (With --insecure the server hands out the lowest free id at join.)
     command: >-
       cvfl-vehicle --server server:50051 --vehicle-id auto --v2v-listen 0.0.0.0:50052
-      --data-dir /data --log-level ${LOG_LEVEL:-INFO} ${TLS_ARGS:---tls-dir /pki}
+      --data-dir /data --log-level ${LOG_LEVEL:-INFO} ${TLS_ARGS:---tls-dir /pki} ${VEHICLE_ARGS:-}
     environment:
       CVFL_HEALTH_PORT: "50052"  # the image's HEALTHCHECK connects to the V2V service
     volumes:
@@ -126,7 +126,7 @@ services:
     network_mode: host
     command: >-
       cvfl-vehicle --server ${CVFL_SERVER:-127.0.0.1:50051} --vehicle-id auto --v2v-listen 0.0.0.0:0
-      --data-dir /data --log-level ${LOG_LEVEL:-INFO} ${TLS_ARGS:---tls-dir /pki}
+      --data-dir /data --log-level ${LOG_LEVEL:-INFO} ${TLS_ARGS:---tls-dir /pki} ${VEHICLE_ARGS:-}
     environment:
       CVFL_HEALTH_PORT: ""  # V2V port unknown in advance: the HEALTHCHECK checks the process
     volumes:
