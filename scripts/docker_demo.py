@@ -16,11 +16,18 @@ Steps, each reusing what an earlier run left:
    reaches the package registry through the host's network (``--network host``).
 4. ``docker compose -f docker/compose.yaml up`` of ``VEHICLES`` vehicles and ``ROUNDS``
    rounds (default 10 / 5) in its own project and bridge network, the server's port
-   published on loopback only; outputs copied to ``runs/docker-demo/``; the summary.
+   published on loopback only: the ``certs`` service writes the PKI into the project's
+   volume, and the server and the vehicles run over mutual TLS; outputs copied to
+   ``runs/docker-demo/``; the summary.
+5. The check that the run was what compose.yaml promises: every container exited 0,
+   ``vehicles_joined == VEHICLES``, and the server served over TLS (its log has no
+   "serving in plaintext"), unless the resolved server command says ``--insecure``
+   (``TLS_ARGS=--insecure``), when it must have served in plaintext.
 
 Containers, networks and volumes of the project are removed at the end, also on
 failure, Ctrl-C or SIGTERM. Environment: VEHICLES, ROUNDS, TIME_SCALE, BASE_IMAGE,
-CVFL_IMAGE, CVFL_DOCKER_CACHE, DATA_DIR, PROJECT, OUT, and compose.yaml's own settings.
+CVFL_IMAGE, CVFL_DOCKER_CACHE, DATA_DIR, PROJECT, OUT, and compose.yaml's own settings
+(TLS_ARGS among them).
 """
 
 from __future__ import annotations
@@ -43,6 +50,7 @@ CVFL_IMAGE = os.environ.get("CVFL_IMAGE", "cvfl:latest")
 DEBIAN_MIRROR = os.environ.get("DEBIAN_MIRROR", "http://deb.debian.org/debian")
 TORCH_WHEEL = "torch==2.13.0"
 ENGINE_START_S = 60.0
+PLAINTEXT_WARNING = "serving in plaintext"  # cvfl-server's log line under --insecure
 
 
 class DockerUnavailable(RuntimeError):
@@ -239,6 +247,16 @@ class Project:
         out = self.compose("ps", "-a", "-q", service, capture_output=True, text=True).stdout
         return out.split()
 
+    def server_insecure(self) -> bool:
+        """Return whether the server's command, as compose resolves it (env, docker/.env), has ``--insecure``."""
+        model = json.loads(self.compose("config", "--format", "json", capture_output=True, text=True).stdout)
+        return "--insecure" in model["services"]["server"]["command"]
+
+    def logs(self, container: str) -> str:
+        """Return a container's stdout and stderr."""
+        result = self.engine.docker("logs", container, capture_output=True, text=True)
+        return result.stdout + result.stderr
+
     def exit_code(self, container: str) -> int:
         out = self.engine.docker("inspect", "-f", "{{.State.ExitCode}}", container, capture_output=True, text=True)
         return int(out.stdout)
@@ -254,6 +272,24 @@ class Project:
     def down(self) -> None:
         self.compose("down", "--volumes", "--remove-orphans", "--timeout", "5", check=False,
                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def transport_problems(server_log: str, summary: dict, vehicles: int, insecure: bool = False) -> list[str]:
+    """Return how a finished run contradicts "every vehicle joined, over mutual TLS" (``insecure``: in plaintext).
+
+    cvfl-server refuses to start without TLS material unless ``--insecure``, and then
+    logs that it serves in plaintext: a run that finished without that line was served
+    over TLS, and every vehicle that joined it presented a certificate of the CA.
+    """
+    problems = []
+    plaintext = PLAINTEXT_WARNING in server_log
+    if plaintext and not insecure:
+        problems.append(f"the server logged {PLAINTEXT_WARNING!r}, though its command has no --insecure")
+    if insecure and not plaintext:
+        problems.append(f"--insecure, but the server never logged {PLAINTEXT_WARNING!r}")
+    if summary.get("vehicles_joined") != vehicles:
+        problems.append(f"vehicles_joined is {summary.get('vehicles_joined')}, not VEHICLES = {vehicles}")
+    return problems
 
 
 @contextlib.contextmanager
@@ -285,17 +321,25 @@ def main() -> int:
             settings.setdefault("TIME_SCALE", os.environ.get("TIME_SCALE", "1"))
             project = Project(engine, os.environ.get("PROJECT", "cvfl-demo"), **settings)
             project.down()  # a project left by a killed run
+            insecure = project.server_insecure()
             project.compose("up", "--no-build")  # attached: returns when every container has exited
-            codes = {c: project.exit_code(c) for s in ("server", "vehicle") for c in project.containers(s)}
+            codes = {c: project.exit_code(c) for s in ("certs", "server", "vehicle") for c in project.containers(s)}
             failed = {c[:12]: code for c, code in codes.items() if code != 0}
             project.copy_out("demo", out)
             summary = json.loads((out / "summary.json").read_text())
             from cvfl.cli import print_summary
 
-            print_summary(summary, out, title=f"docker compose ({vehicles} vehicles, {rounds} rounds)")
+            transport = "in plaintext (--insecure)" if insecure else "over mutual TLS"
+            print_summary(summary, out, title=f"docker compose ({vehicles} vehicles, {rounds} rounds, {transport})")
+            (server,) = project.containers("server")
+            problems = transport_problems(project.logs(server), summary, vehicles, insecure)
             if failed:
-                log(f"containers exited non-zero: {failed}")
+                problems.append(f"containers exited non-zero: {failed}")
+            for problem in problems:
+                log(problem)
+            if problems:
                 return 1
+            log(f"{summary['vehicles_joined']} of {vehicles} vehicles joined {transport}")
             return 0
         except KeyboardInterrupt:
             log("interrupted: removing the project's containers, network and volume")

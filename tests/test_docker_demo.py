@@ -4,15 +4,20 @@ The same steps as ``make docker-demo`` (scripts/docker_demo.py): the engine the
 environment reaches, or — as root — our own dockerd under ~/.cache/cvfl/docker (apt
 installs docker.io and debootstrap, pip compose-go, when missing); the base image
 bootstrapped from Debian once and cached; the cvfl image built offline. Each test runs
-its own compose project (its own bridge network, the server's port on loopback only)
-and removes it, volumes included. Nothing is pulled from or pushed to a registry.
-Skipped, saying why, only where no engine is reachable and none can be started.
+its own compose project (its own bridge network, its own PKI volume written by the
+``certs`` service, the server's port on loopback only) and removes it, volumes
+included. Every run is over mutual TLS, compose.yaml's default. Nothing is pulled
+from or pushed to a registry. Skipped, saying why, only where no engine is reachable
+and none can be started.
 """
 
 from __future__ import annotations
 
 import importlib.util
 import json
+import re
+import socket
+import ssl
 import time
 import uuid
 from pathlib import Path
@@ -77,8 +82,13 @@ class ComposeRun:
         return container
 
     def logs(self, container: str) -> str:
-        result = self.engine.docker("logs", container, capture_output=True, text=True)
-        return result.stdout + result.stderr
+        return self.project.logs(container)
+
+    def wait_for_log(self, container: str, text: str) -> None:
+        deadline = time.monotonic() + RUN_TIMEOUT_S
+        while text not in self.logs(container):
+            assert time.monotonic() < deadline, self.logs(container)
+            time.sleep(0.2)
 
     def wait(self) -> dict[str, int]:
         """Wait for every container to exit; return their exit codes by service-replica name."""
@@ -103,22 +113,71 @@ def _by_service(codes: dict[str, int]) -> dict[str, list[int]]:
     return grouped
 
 
-def test_a_compose_run_is_cvfl_simulate_of_its_config_and_the_server_turned_healthy(engine, tmp_path):
-    # --scale vehicle=N with VEHICLES=N: the replicas take ids 0..N-1 at join
+def test_a_compose_run_is_cvfl_simulate_of_its_config_over_mutual_tls(engine, tmp_path):
+    # --scale vehicle=N with VEHICLES=N: the replicas claim certificates 0..N-1 of the PKI volume
     with ComposeRun(engine, VEHICLES=3, ROUNDS=3, SEED=2) as run:
         run.up("--scale", "vehicle=3")
         codes = _by_service(run.wait())
-        assert codes == {"server": [0], "vehicle": [0, 0, 0]}, run.logs(run.container("server"))
-        health = json.loads(engine.docker("inspect", "-f", "{{json .State.Health}}", run.container("server"),
+        server = run.container("server")
+        assert codes == {"server": [0], "vehicle": [0, 0, 0]}, run.logs(server)
+        assert run.project.exit_code(run.container("certs")) == 0
+        health = json.loads(engine.docker("inspect", "-f", "{{json .State.Health}}", server,
                                           capture_output=True, text=True).stdout)
         assert any(check["ExitCode"] == 0 for check in health["Log"]), health  # the vehicles waited for it
         networked, summary, out = run.outputs(tmp_path)
+        assert docker_demo.transport_problems(run.logs(server), summary, 3) == []
+        joined = [int(m[1]) for c in run.project.containers("vehicle")
+                  for m in re.finditer(r"vehicle (\d+) joined", run.logs(c))]
+        assert sorted(joined) == [0, 1, 2]  # one certificate each
     # the containers read the data set at /data; the same files on this host
     config = load_config(out / "config.toml", [f"run.data_dir={DEBIAN_FASHION_MNIST_DIR}"])
     assert (config.run.vehicles, config.run.rounds, config.run.seed) == (3, 3, 2)
     simulated, _ = run_simulation(config)
     assert_same_metrics(networked, simulated)
     assert summary["rounds"] == 3
+
+
+_HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes.fromhex("000000040000000000")  # + empty SETTINGS
+
+
+def _first_bytes(port: int, ca: Path | None = None, cert: Path | None = None, key: Path | None = None):
+    """Return (DNS names of the server's certificate, its first bytes after an HTTP/2 preface) on 127.0.0.1:``port``.
+
+    Without ``ca`` plaintext; with ``ca`` TLS verifying the server as ``server``, with
+    ``cert``/``key`` also presenting a client certificate. b"": the server closed on us.
+    """
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as raw:
+        raw.settimeout(10)
+        if ca is None:
+            connection, names = raw, set()
+        else:
+            context = ssl.create_default_context(cafile=str(ca))
+            context.set_alpn_protocols(["h2"])
+            if cert is not None:
+                context.load_cert_chain(str(cert), str(key))
+            connection = context.wrap_socket(raw, server_hostname="server")  # raises unless the CA's and `server`
+            names = {value for kind, value in connection.getpeercert()["subjectAltName"] if kind == "DNS"}
+        try:
+            connection.sendall(_HTTP2_PREFACE)
+            return names, connection.recv(64)
+        except (ConnectionResetError, ssl.SSLError):  # refused after the handshake (TLS 1.3: no client certificate)
+            return names, b""
+
+
+def test_the_server_port_speaks_only_mutual_tls_with_the_volume_ca(engine, tmp_path):
+    with ComposeRun(engine, VEHICLES=2, ROUNDS=1) as run:
+        run.up("server")  # the certs service, then the server, waiting for vehicles that never come
+        server = run.container("server")
+        run.wait_for_log(server, "listening")
+        for name in ("ca.crt", "vehicle-0.crt", "vehicle-0.key"):
+            engine.docker("cp", f"{server}:/pki/{name}", str(tmp_path / name), capture_output=True)
+        port = int(run.project.env["SERVER_PORT"].rsplit(":", 1)[1])
+        assert _first_bytes(port) == (set(), b"")  # plaintext: closed
+        names, reply = _first_bytes(port, tmp_path / "ca.crt")  # the CA's server, but no client certificate
+        assert "server" in names and reply == b""
+        names, reply = _first_bytes(port, tmp_path / "ca.crt", tmp_path / "vehicle-0.crt", tmp_path / "vehicle-0.key")
+        assert reply[3:4] == b"\x04", reply  # a vehicle's certificate: the server's HTTP/2 SETTINGS frame
+        assert docker_demo.PLAINTEXT_WARNING not in run.logs(server)
 
 
 def test_the_image_runs_as_the_non_root_user(engine):
@@ -166,7 +225,7 @@ def test_a_replica_beyond_vehicles_is_refused_and_the_run_completes(engine, tmp_
         codes = run.wait()
         refused = [c for c in run.project.containers("vehicle") if run.project.exit_code(c) != 0]
         assert len(refused) == 1, codes
-        assert "taken" in run.logs(refused[0])  # RESOURCE_EXHAUSTED: all 2 vehicle ids are taken
+        assert "in use" in run.logs(refused[0])  # every vehicle certificate of the PKI volume is claimed
         _, summary, _ = run.outputs(tmp_path)
     assert _by_service(codes)["server"] == [0]
     assert summary["rounds"] == 2
