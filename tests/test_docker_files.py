@@ -417,6 +417,22 @@ def test_the_certs_script_creates_the_pki_once_then_only_adds_vehicles(tmp_path)
     assert files(share) == before
 
 
+def test_the_several_machines_page_names_the_volumes_services_and_variables_of_compose():
+    text = (ROOT / "docs" / "several-machines.md").read_text()
+    commands = "\n".join(re.findall(r"```sh\n(.*?)```", text, re.S))
+    raw = yaml.safe_load((DOCKER / "compose.yaml").read_text())
+    volumes = {(spec or {}).get("name", f"{raw['name']}_{name}") for name, spec in raw["volumes"].items()}
+    mounted = set(re.findall(r"-v ([\w.-]+):/pki", commands))
+    assert mounted == {"cvfl_pki", "cvfl-vehicle-pki"} and mounted <= volumes
+    model = compose_model(BASE)
+    services = re.findall(r"docker compose -f docker/compose\.yaml (?:up(?: -d)?|run --rm|kill -s HUP) ([\w-]+)", commands)
+    assert set(services) == {"server", "vehicle-host", "certs"} and set(services) <= set(model["services"])
+    active, examples = env_example()
+    assert set(re.findall(r"\b([A-Z][A-Z_]+)=", commands)) <= set(active) | set(examples)
+    # the files a vehicle machine gets: never the CA's key
+    assert "ca.key" not in " ".join(re.findall(r"tar -C /pki -cf - (.*)", commands) + re.findall(r'files="(.*)"', commands))
+
+
 @pytest.mark.slow  # runs python --help and pip install --help
 def test_every_environment_variable_the_files_set_is_read():
     """Compose's `environment:` and the Dockerfile's ENV: each one is read by cvfl, the HEALTHCHECK, python or pip."""
