@@ -109,6 +109,8 @@ def launch(
     out: opt.Out = Path("runs/launch"),
     resume: opt.Resume = False,
     force: opt.Force = False,
+    insecure: bool = typer.Option(False, "--insecure", help="Plaintext gRPC (default: mutual TLS with a PKI made "
+                                                             "for the run in OUT/tls)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Run the same process as `cvfl simulate` as real processes: one cvfl-server and N cvfl-vehicle on loopback."""
@@ -137,7 +139,7 @@ def launch(
                 progress.update(bar, advance=1, acc=f"{m['test_accuracy']:.3f}", heads=m["n_cluster_heads"],
                                 part=m["n_participants"])
 
-        summary = run_launch(cfg, out, on_event, mode=opt.output_mode(resume, force))
+        summary = run_launch(cfg, out, on_event, mode=opt.output_mode(resume, force), tls=not insecure)
     print_summary(summary, out, "cvfl launch")
 
 

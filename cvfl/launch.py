@@ -2,14 +2,17 @@
 
 The server binds a free port and announces it on its event stream (one JSON
 object per line on stdout); the vehicles bind free ports for their V2V services
-and announce them when they join. Whatever happens — the run ends, fails, or the
-user presses Ctrl-C — every child process is stopped before this returns.
+and announce them when they join. Everything runs over mutual TLS with a PKI made
+for the run in ``OUT/tls`` (kept for ``--resume``), unless ``tls=False``. Whatever
+happens — the run ends, fails, or the user presses Ctrl-C — every child process is
+stopped before this returns.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -17,8 +20,10 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
+from cvfl.common import pki
 from cvfl.common.config import Config, dump_config
 from cvfl.common.errors import CvflError
+from cvfl.rounds.algorithm import BUILT_IN
 
 _STOP_WAIT_S = 5.0
 _MODE_FLAGS = {"new": [], "resume": ["--resume"], "force": ["--force"]}  # the server's, for its --out
@@ -36,6 +41,7 @@ def launch(
     log_dir: str | Path | None = None,
     extra_vehicle_args: list[str] | None = None,
     mode: str = "new",
+    tls: bool = True,
 ) -> dict:
     """Run ``config`` as real processes on loopback; return the summary the server wrote.
 
@@ -43,6 +49,11 @@ def launch(
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    tls_dir = run_pki(out / "tls", config.run.vehicles, reuse=mode == "resume") if tls else None
+    server_tls = ["--tls-dir", str(tls_dir)] if tls_dir else ["--insecure"]
+    # the operator chose this config: its plug-ins are theirs, so the vehicles may run them
+    allowed = [*(["--allow-task", config.run.task] if config.run.task else []),
+               *(["--allow-algorithm", config.run.algorithm] if config.run.algorithm not in BUILT_IN else [])]
     logs = Path(log_dir) if log_dir is not None else out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     children: list[subprocess.Popen] = []
@@ -58,7 +69,7 @@ def launch(
         try:
             server = subprocess.Popen(
                 [*program_command("cvfl.server.cli"), "--listen", "127.0.0.1:0", "--config", str(config_path),
-                 "--out", str(out), "--events", "--log-level", "INFO", *_MODE_FLAGS[mode]],
+                 "--out", str(out), "--events", "--log-level", "INFO", *_MODE_FLAGS[mode], *server_tls],
                 stdout=subprocess.PIPE, stderr=log_file("server.log"), text=True,
             )
             children.append(server)
@@ -76,7 +87,8 @@ def launch(
             for k in range(config.run.vehicles):
                 children.append(subprocess.Popen(
                     [*program_command("cvfl.vehicle.cli"), "--server", address, "--vehicle-id", str(k),
-                     "--v2v-listen", "127.0.0.1:0", "--log-level", "INFO", *(extra_vehicle_args or [])],
+                     "--v2v-listen", "127.0.0.1:0", "--log-level", "INFO", *server_tls, *allowed,
+                     *(extra_vehicle_args or [])],
                     stdout=subprocess.DEVNULL, stderr=log_file(f"vehicle-{k}.log"),
                 ))
             summary = None
@@ -95,6 +107,24 @@ def launch(
             stop_all(children)
             for handle in handles:
                 handle.close()
+
+
+def run_pki(directory: Path, vehicles: int, reuse: bool, server_names: tuple[str, ...] = ()) -> Path:
+    """Return ``directory`` holding a PKI for ``vehicles`` vehicles: made fresh, or (``reuse``) the one there.
+
+    ``server_names`` are the server's host names or addresses besides loopback.
+    """
+    if reuse and (directory / "server.crt").is_file():
+        missing = vehicles - len(list(directory.glob("vehicle-*.crt")))
+        if missing > 0:
+            pki.add(directory, missing)
+        return directory
+    fresh = directory.with_name(f".{directory.name}-{os.getpid()}")
+    shutil.rmtree(fresh, ignore_errors=True)
+    pki.create(fresh, vehicles, server_names)
+    shutil.rmtree(directory, ignore_errors=True)
+    fresh.rename(directory)
+    return directory
 
 
 def stop_all(children: list[subprocess.Popen]) -> None:

@@ -33,7 +33,8 @@ import pytest
 from cvfl.common.config import Config, dump_config, load_config
 from cvfl.common.datasets import locate_dataset, write_idx
 from cvfl.common.errors import DataError
-from cvfl.launch import program_command, stop_all
+from cvfl.common.pki import vehicle_files
+from cvfl.launch import program_command, run_pki, stop_all
 
 CLI_TIMEOUT_S = 120  # a hung program fails its test instead of hanging the suite
 SERVER_TIMEOUT_S = 300  # the same for a whole networked run (they take well under a minute)
@@ -230,14 +231,23 @@ class CvflServer:
 
     def __init__(self, config: Config, directory: Path, listen: str = "127.0.0.1:0",
                  popen: Callable[..., subprocess.Popen] = subprocess.Popen,
-                 timeout_s: float = SERVER_TIMEOUT_S, server_args: Sequence[str] = ()) -> None:
+                 timeout_s: float = SERVER_TIMEOUT_S, server_args: Sequence[str] = (), tls: bool = True) -> None:
         self.directory, self.out, self.log = directory, directory / "out", directory / "server.log"
         self.vehicles: list[subprocess.Popen] = []
         self._logs = [open(self.log, "w")]
         dump_config(config, directory / "config.toml")
+        # mutual TLS, as the programs run by default: a PKI in DIR/tls (kept for a resumed server in the same DIR)
+        host = listen.rsplit(":", 1)[0]
+        self.tls_dir = run_pki(directory / "tls", config.run.vehicles, reuse=True,
+                               server_names=(host,) if host not in ("127.0.0.1", "localhost", "0.0.0.0") else ()) \
+            if tls else None
+        self._tls = ["--tls-dir", str(self.tls_dir)] if tls else ["--insecure"]
+        self._next_auto = 0  # with TLS, 'auto' vehicles get certificates 0, 1, … in start order
+        self._allowed = [*(["--allow-task", config.run.task] if config.run.task else []),
+                         *(["--allow-algorithm", config.run.algorithm] if ":" in config.run.algorithm else [])]
         self.process = popen(
             [*program_command("cvfl.server.cli"), "--listen", listen, "--config", str(directory / "config.toml"),
-             "--out", str(self.out), "--events", "--log-level", "INFO", *server_args],
+             "--out", str(self.out), "--events", "--log-level", "INFO", *self._tls, *server_args],
             stdout=subprocess.PIPE, stderr=self._logs[0], text=True)
         self._watchdog = threading.Timer(timeout_s, self.process.kill)
         self._watchdog.daemon = True
@@ -260,12 +270,21 @@ class CvflServer:
 
     def start_vehicle(self, *options: str, vehicle_id: int | str = "auto", log_name: str | None = None,
                       popen: Callable[..., subprocess.Popen] | None = None) -> subprocess.Popen:
-        """Return a started ``cvfl-vehicle`` of this server (``--vehicle-id``, then ``options``), logging to a file."""
+        """Return a started ``cvfl-vehicle`` of this server (``--vehicle-id``, then ``options``), logging to a file.
+
+        With TLS, vehicle ``k`` gets ``--tls-dir`` (its ``vehicle-k.*``); an 'auto' one gets the
+        next certificate's three files and finds its id in the certificate.
+        """
         name = log_name or f"vehicle-{vehicle_id}-{time.monotonic_ns()}.log"  # a restarted vehicle: a new log
         self._logs.append(open(self.directory / name, "w"))
+        tls = self._tls
+        if self.tls_dir is not None and vehicle_id == "auto":
+            files = vehicle_files(self.tls_dir, self._next_auto)
+            self._next_auto += 1
+            tls = ["--tls-ca", str(files.ca), "--tls-cert", str(files.cert), "--tls-key", str(files.key)]
         vehicle = (popen or subprocess.Popen)(
             [*program_command("cvfl.vehicle.cli"), "--server", self.address, "--vehicle-id", str(vehicle_id),
-             "--log-level", "INFO", *options], stdout=subprocess.DEVNULL, stderr=self._logs[-1])
+             "--log-level", "INFO", *tls, *self._allowed, *options], stdout=subprocess.DEVNULL, stderr=self._logs[-1])
         self.vehicles.append(vehicle)
         return vehicle
 

@@ -9,11 +9,11 @@ import time
 
 import pytest
 
-from cvfl.common.config import dump_config, load_config
+from cvfl.common.config import load_config
 from cvfl.common.datasets import DEBIAN_FASHION_MNIST_DIR
-from cvfl.launch import launch, program_command, stop_all
+from cvfl.launch import launch
 from cvfl.simulation import run_simulation
-from tests.conftest import assert_same_metrics
+from tests.conftest import CvflServer, assert_same_metrics
 
 pytestmark = pytest.mark.skipif(not DEBIAN_FASHION_MNIST_DIR.is_dir(), reason="needs dataset-fashion-mnist")
 pytestmark = [pytestmark, pytest.mark.slow]  # 11-process runs, kills and restarts: left out of `make test-fast`
@@ -73,36 +73,6 @@ def test_links_that_break_early_make_every_member_late(tmp_path):
         assert m["n_participants"] == m["n_cluster_heads"]  # the heads' own updates still arrive
 
 
-class Run:
-    """A server and its vehicles started by hand, with the server's event stream."""
-
-    def __init__(self, tmp_path, config):
-        self.tmp, self.config = tmp_path, config
-        dump_config(config, tmp_path / "config.toml")
-        self.server = subprocess.Popen(
-            [*program_command("cvfl.server.cli"), "--listen", "127.0.0.1:0", "--config", str(tmp_path / "config.toml"),
-             "--out", str(tmp_path / "out"), "--events", "--log-level", "INFO"], stdout=subprocess.PIPE, text=True,
-            stderr=open(tmp_path / "server.log", "w"))
-        self.address = self.next("listening")["address"]
-        self.vehicles = {k: self.start_vehicle(k) for k in range(config.run.vehicles)}
-
-    def start_vehicle(self, k):
-        return subprocess.Popen([*program_command("cvfl.vehicle.cli"), "--server", self.address, "--vehicle-id", str(k), "--log-level", "INFO"],
-                                stderr=open(self.tmp / f"vehicle-{k}-{time.monotonic_ns()}.log", "w"))
-
-    def next(self, kind):
-        for line in self.server.stdout:
-            event = json.loads(line)
-            if event["event"] == kind:
-                return event
-            if event["event"] == "done" and kind != "done":
-                break
-        raise AssertionError(f"server ended before a {kind!r} event; see {self.tmp / 'server.log'}")
-
-    def close(self):
-        stop_all([self.server, *self.vehicles.values()])
-
-
 @pytest.fixture
 def fault_config():
     # parking lot: every vehicle in range and never leaving, so all 10 are scheduled every round;
@@ -113,7 +83,8 @@ def fault_config():
 
 @pytest.mark.parametrize("victim_role", ["member", "head"])
 def test_a_vehicle_killed_mid_round_is_lost_then_rejoins(tmp_path, fault_config, victim_role):
-    run = Run(tmp_path, fault_config)
+    run = CvflServer(fault_config, tmp_path)
+    vehicles = {k: run.start_vehicle(vehicle_id=k) for k in range(fault_config.run.vehicles)}
     try:
         plan = run.next("plan")  # round 1
         assert plan["round"] == 1
@@ -122,7 +93,7 @@ def test_a_vehicle_killed_mid_round_is_lost_then_rejoins(tmp_path, fault_config,
         victim = next(v for v, role in roles.items() if role == victim_role)
         members_of_victim = [v for v, role, head in plan["vehicles"] if role == "member" and head == victim]
         killed_at = time.monotonic()
-        os.kill(run.vehicles[victim].pid, signal.SIGKILL)
+        os.kill(vehicles[victim].pid, signal.SIGKILL)
         metrics = run.next("round")["metrics"]
         assert metrics["round"] == 2
         # the round ends within its wall-clock deadline (grace) plus the time to train
@@ -135,15 +106,15 @@ def test_a_vehicle_killed_mid_round_is_lost_then_rejoins(tmp_path, fault_config,
         plan3 = run.next("plan")
         assert victim not in {v for v, _, _ in plan3["vehicles"]}
         # restarted, it joins again and is scheduled again (it may miss the broadcast under way)
-        run.vehicles[victim] = run.start_vehicle(victim)
+        vehicles[victim] = run.start_vehicle(vehicle_id=victim)
         while run.next("joined")["vehicle"] != victim:
             pass
         later = [run.next("plan") for _ in range(3)]
         assert any(victim in {v for v, _, _ in p["vehicles"]} for p in later)
         run.next("done")
-        assert run.server.wait(timeout=30) == 0
+        assert run.process.wait(timeout=30) == 0
     finally:
-        run.close()
+        run.stop()
 
 
 def _alive(pids):

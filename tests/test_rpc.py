@@ -100,9 +100,9 @@ BAD_UPLOADS = {
                                   "members send their update to their cluster-head"),
     "wrong model version": (lambda s, ch: _upload(s, _header(4, version=1), _delta(1)), C.INVALID_ARGUMENT, "model version 0"),
     "false sample total": (lambda s, ch: _upload(s, _header(0, num_samples=999, contributors=[0, 1]), _delta(2)),
-                           C.INVALID_ARGUMENT, "not the contributors' total 300"),
+                           C.INVALID_ARGUMENT, "not the total its contributors reported in Step 1"),
     "contributor not in the cluster": (lambda s, ch: _upload(s, _header(0, num_samples=500, contributors=[0, 3]), _delta(2)),
-                                       C.INVALID_ARGUMENT, "name only its planned members [1, 2]"),
+                                       C.INVALID_ARGUMENT, "name only its planned members, each once"),
     "past its emulated deadline": (lambda s, ch: _upload(s, _header(3), _delta(3)), C.DEADLINE_EXCEEDED, "deadline missed"),
     "loss of a vehicle outside the cluster": (
         lambda s, ch: _upload(s, _header(0, num_samples=600, contributors=[0, 1, 2], member_losses={1: 0.1, 4: 0.2}), _delta(2)),
@@ -185,8 +185,9 @@ BAD_SUBMISSIONS = {
     "undecodable bytes": (lambda s, ch: ch.stream_unary("/cvfl.v1.V2V/Submit")(iter([b"\xff"]), timeout=5),
                           C.INVALID_ARGUMENT, "not a valid cvfl.v1.UpdateChunk"),
     "a vehicle not in the cluster": (lambda s, ch: _submit(s, _header(7, round_index=5), _delta(1)),
-                                     C.PERMISSION_DENIED, "not in the cluster of head 0"),
-    "stale round": (lambda s, ch: _submit(s, _header(1, round_index=4), _delta(1)), C.FAILED_PRECONDITION, "stale round 4"),
+                                     C.PERMISSION_DENIED, "does not collect an update from vehicle 7 now"),
+    "stale round": (lambda s, ch: _submit(s, _header(1, round_index=4), _delta(1)), C.PERMISSION_DENIED,
+                    "does not collect an update from vehicle 1 now"),
     "false sample count": (lambda s, ch: _submit(s, _header(1, round_index=5, num_samples=5), _delta(1)),
                            C.INVALID_ARGUMENT, "reported 200 samples"),
     "other protocol version": (lambda s, ch: _submit(s, _header(1, round_index=5, protocol=3), _delta(1)),
@@ -214,7 +215,8 @@ def test_a_bad_submission_to_a_head_is_refused_and_changes_nothing(head, case):
 def test_a_vehicle_that_is_not_a_head_refuses_updates(head):
     service, stub, _ = head
     service.begin(5, None)
-    _expect(lambda: _submit(stub, _header(1, round_index=5), _delta(1)), C.FAILED_PRECONDITION, "is not a cluster-head in round 5")
+    _expect(lambda: _submit(stub, _header(1, round_index=5), _delta(1)), C.PERMISSION_DENIED,
+            "vehicle 0 does not collect an update from vehicle 1 now")
 
 
 def test_a_duplicate_or_late_submission_to_a_head_is_refused(head):

@@ -32,18 +32,26 @@ def _memory_mib(log: Path) -> tuple[float, float] | None:
     return (float(found[-1][0]), float(found[-1][1])) if found else None
 
 
-def run_networked_bench(config: Config) -> dict:
-    """Return per-round wall times of launch and simulate, their ratio, and peak memory per process."""
+def _launch(config: Config, tls: bool) -> tuple[list[dict], list[tuple[float, float]], tuple[float, float]]:
+    """Return (metrics, vehicles' memory, server's memory) of one ``cvfl launch`` run."""
     import json
 
-    simulated, _ = run_simulation(config)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
-        launch(config, out)
+        launch(config, out, tls=tls)
         networked = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
         vehicles = [m for k in range(config.run.vehicles) if (m := _memory_mib(out / "logs" / f"vehicle-{k}.log"))]
         server = _memory_mib(out / "logs" / "server.log") or (float("nan"), float("nan"))
-    simulate_s, launch_s = _mean_round_s(simulated), _mean_round_s(networked)
+    return networked, vehicles, server
+
+
+def run_networked_bench(config: Config) -> dict:
+    """Return per-round wall times of simulate and of launch over mTLS and in plaintext, their ratios, and peak
+    memory per process (of the TLS run)."""
+    simulated, _ = run_simulation(config)
+    networked, vehicles, server = _launch(config, tls=True)
+    plaintext, _, _ = _launch(config, tls=False)
+    simulate_s, launch_s, plain_s = _mean_round_s(simulated), _mean_round_s(networked), _mean_round_s(plaintext)
     peak = [v[0] for v in vehicles]
     pss = [v[1] for v in vehicles]
     return {
@@ -52,11 +60,14 @@ def run_networked_bench(config: Config) -> dict:
         "rounds": config.run.rounds,
         "simulate_s_per_round": simulate_s,
         "launch_s_per_round": launch_s,
-        "ratio": launch_s / simulate_s,
+        "ratio": launch_s / simulate_s,  # over mTLS, as cvfl launch runs by default
+        "launch_insecure_s_per_round": plain_s,
+        "ratio_insecure": plain_s / simulate_s,
         "vehicle_peak_rss_mib_max": max(peak, default=float("nan")),
         "vehicle_pss_mib_mean": float(np.mean(pss)) if pss else float("nan"),
         "server_peak_rss_mib": server[0],
         "total_pss_gib": (sum(pss) + server[1]) / 1024,
         "total_peak_rss_gib_upper_bound": (sum(peak) + server[0]) / 1024,
-        "same_heads_every_round": all(a["cluster_heads"] == b["cluster_heads"] for a, b in zip(simulated, networked)),
+        "same_heads_every_round": all(a["cluster_heads"] == b["cluster_heads"] == c["cluster_heads"]
+                                      for a, b, c in zip(simulated, networked, plaintext)),
     }

@@ -33,6 +33,42 @@ TimeScale = Annotated[
 Out = Annotated[Path, typer.Option(help="Output directory: config.toml, metrics.jsonl, summary.json, checkpoint.npz.")]
 Resume = Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its last checkpointed round.")]
 Force = Annotated[bool, typer.Option("--force", help="Start over in an --out that holds a run (its outputs are replaced).")]
+TlsDir = Annotated[Optional[Path], typer.Option(help="PKI directory of `cvfl certs`: mutual TLS with its CA and this "
+                                                     "program's certificate (server.* or vehicle-<id>.*).")]
+TlsCa = Annotated[Optional[Path], typer.Option(help="CA certificate (PEM) instead of --tls-dir; with --tls-cert, --tls-key.")]
+TlsCert = Annotated[Optional[Path], typer.Option(help="This program's certificate (PEM).")]
+TlsKey = Annotated[Optional[Path], typer.Option(help="This program's private key (PEM).")]
+TlsCrl = Annotated[Optional[Path], typer.Option(help="The CA's revocation list (PEM; default with --tls-dir: its crl.pem).")]
+Insecure = Annotated[bool, typer.Option("--insecure", help="Plaintext gRPC, identities as claimed: trusted networks only.")]
+
+
+def tls_material(tls_dir: Optional[Path], ca: Optional[Path], cert: Optional[Path], key: Optional[Path],
+                 crl: Optional[Path], insecure: bool, vehicle_id: int | None = None, server: bool = False):
+    """Return the program's :class:`~cvfl.common.tls.Tls` from its options, or None with ``--insecure``.
+
+    ``server`` loads ``server.*`` from ``--tls-dir``, else ``vehicle-<vehicle_id>.*``
+    (``vehicle_id`` None: the only vehicle certificate there).
+    """
+    from cvfl.common.pki import TlsFiles, server_files, vehicle_files
+    from cvfl.common.tls import Tls
+
+    given = [name for name, value in (("--tls-dir", tls_dir), ("--tls-ca", ca), ("--tls-cert", cert),
+                                      ("--tls-key", key), ("--tls-crl", crl)) if value is not None]
+    if insecure:
+        if given:
+            raise CvflError(f"--insecure excludes {', '.join(given)}")
+        return None
+    if tls_dir is not None:
+        if ca or cert or key:
+            raise CvflError("--tls-dir excludes --tls-ca/--tls-cert/--tls-key: give the directory or the three files")
+        files = server_files(tls_dir) if server else vehicle_files(tls_dir, vehicle_id)
+        return Tls.load(TlsFiles(files.ca, files.cert, files.key, crl or files.crl))
+    if ca and cert and key:
+        return Tls.load(TlsFiles(ca, cert, key, crl))
+    if given:
+        raise CvflError("--tls-ca, --tls-cert and --tls-key go together (or give --tls-dir)")
+    raise CvflError("no TLS material: give --tls-dir DIR (make one with `cvfl certs DIR --vehicles N`) or "
+                    "--tls-ca/--tls-cert/--tls-key; --insecure runs in plaintext")
 
 
 def output_mode(resume: bool, force: bool) -> str:

@@ -151,6 +151,8 @@ class NetworkConfig:
     time_scale: float = 0.0
     # a vehicle whose server went away tries to rejoin the same run for this long, then exits
     reconnect_s: float = 120.0
+    # the share of run.vehicles that must stay connected: a round that starts with fewer ends the run (non-zero exit)
+    quorum: float = 0.5
 
 
 @dataclass
@@ -232,6 +234,7 @@ _MINIMUM = {
     ("network", "max_message_bytes"): (1024, True),
     ("network", "time_scale"): (0, True),
     ("network", "reconnect_s"): (0, True),
+    ("network", "quorum"): (0, False),
 }
 
 
@@ -311,8 +314,9 @@ def validate(config: Config) -> Config:
     if algorithm not in ALGORITHMS and not _is_import_path(algorithm):
         raise ConfigError(f"run.algorithm = {algorithm!r} is not one of: {', '.join(ALGORITHMS)}, "
                           f"nor a plug-in 'module:factory' or 'path/to/file.py:factory'")
-    if config.clustering.fraction > 1:
-        raise ConfigError(f"clustering.fraction = {config.clustering.fraction} must be ≤ 1")
+    for name, value in (("clustering.fraction", config.clustering.fraction), ("network.quorum", config.network.quorum)):
+        if value > 1:
+            raise ConfigError(f"{name} = {value} must be ≤ 1")
     if config.data.min_shards > config.data.max_shards:
         raise ConfigError(
             f"data.min_shards = {config.data.min_shards} exceeds data.max_shards = {config.data.max_shards}"

@@ -11,3 +11,7 @@ class ConfigError(CvflError):
 
 class DataError(CvflError):
     """A dataset is missing, corrupt or does not match its checksum."""
+
+
+class QuorumLost(CvflError):
+    """Fewer vehicles remain connected than ``network.quorum`` asks: the run cannot go on as configured."""

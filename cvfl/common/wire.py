@@ -7,13 +7,16 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 
 import grpc
 import numpy as np
 from google.protobuf.message import DecodeError, Message
 
 from cvfl.common.codec import CodecError, from_wire, split_chunks, to_wire
+from cvfl.common.errors import CvflError
 from cvfl.v1 import cvfl_pb2 as pb
 
 PROTOCOL_VERSION = 1
@@ -45,6 +48,11 @@ def channel_options(max_message_bytes: int) -> list[tuple[str, int]]:
     ]
 
 
+def server_options(max_message_bytes: int) -> list[tuple[str, int]]:
+    """Return a gRPC server's options: :func:`channel_options`, and one server per port (no SO_REUSEPORT)."""
+    return [*channel_options(max_message_bytes), ("grpc.so_reuseport", 0)]
+
+
 KEEPALIVE_S = 10
 KEEPALIVE_TIMEOUT_S = 10
 
@@ -57,6 +65,13 @@ def check_protocol(version: int, peer: str) -> None:
             f"{peer} speaks cvfl protocol v{version}, this process speaks v{PROTOCOL_VERSION}: "
             "run the same cvfl release on every host",
         )
+
+
+def check_reply(version: int, peer: str) -> None:
+    """Raise CvflError unless a reply from ``peer`` speaks this process's protocol (the caller's side of the check)."""
+    if version != PROTOCOL_VERSION:
+        raise CvflError(f"{peer} replied in cvfl protocol v{version}, this process speaks v{PROTOCOL_VERSION}: "
+                        "run the same cvfl release on every host")
 
 
 def parse(message_type: type[Message], raw: bytes) -> Message:
@@ -75,32 +90,47 @@ def _abort(context: grpc.ServicerContext, exc: Rejected) -> None:
     context.abort(exc.code, exc.detail)
 
 
-def unary(handler: Callable, reply_type: type[Message]) -> grpc.RpcMethodHandler:
-    """Return a unary handler that receives raw bytes, so undecodable requests get our message."""
+class Open:
+    """A gate that admits everyone, for services called only by trusted code (tests)."""
+
+    @staticmethod
+    @contextmanager
+    def admit(context, method: str):
+        yield None
+
+
+def unary(handler: Callable, reply_type: type[Message], gate=Open, method: str = "") -> grpc.RpcMethodHandler:
+    """Return a unary handler that receives raw bytes, so undecodable requests get our message.
+
+    ``gate.admit(context, method)`` admits the call first and gives the handler its caller.
+    """
 
     def call(raw: bytes, context: grpc.ServicerContext):
         try:
-            return handler(raw, context)
+            with gate.admit(context, method) as caller:
+                return handler(raw, context, caller)
         except Rejected as exc:
             _abort(context, exc)
 
     return grpc.unary_unary_rpc_method_handler(call, response_serializer=reply_type.SerializeToString)
 
 
-def client_stream(handler: Callable, reply_type: type[Message]) -> grpc.RpcMethodHandler:
+def client_stream(handler: Callable, reply_type: type[Message], gate=Open, method: str = "") -> grpc.RpcMethodHandler:
     def call(raw_iterator: Iterator[bytes], context: grpc.ServicerContext):
         try:
-            return handler(raw_iterator, context)
+            with gate.admit(context, method) as caller:
+                return handler(raw_iterator, context, caller)
         except Rejected as exc:
             _abort(context, exc)
 
     return grpc.stream_unary_rpc_method_handler(call, response_serializer=reply_type.SerializeToString)
 
 
-def server_stream(handler: Callable, reply_type: type[Message]) -> grpc.RpcMethodHandler:
+def server_stream(handler: Callable, reply_type: type[Message], gate=Open, method: str = "") -> grpc.RpcMethodHandler:
     def call(raw: bytes, context: grpc.ServicerContext):
         try:
-            yield from handler(raw, context)
+            with gate.admit(context, method) as caller:
+                yield from handler(raw, context, caller)
         except Rejected as exc:
             _abort(context, exc)
 
@@ -118,18 +148,30 @@ def update_chunks(header: pb.UpdateHeader, delta: np.ndarray) -> Iterator[pb.Upd
         yield pb.UpdateChunk(header=header, data=piece) if i == 0 else pb.UpdateChunk(data=piece)
 
 
+FIRST_CHUNK_S = 10.0
+"""Wall-clock seconds a receiver waits for the first chunk of an update stream before cancelling it."""
+
+
 def read_update(
-    raw_iterator: Iterable[bytes], num_parameters: int, max_bytes: int
+    raw_iterator: Iterable[bytes], num_parameters: int, max_bytes: int, context: grpc.ServicerContext | None = None,
 ) -> tuple[pb.UpdateHeader, Callable[[], np.ndarray]]:
     """Return the header of a streamed update and a function that reads and validates its tensor.
 
     The caller checks the header (round, sender, duplicates) before paying for the data.
+    With ``context``, a stream whose header does not come within :data:`FIRST_CHUNK_S` is cancelled.
     """
     iterator = iter(raw_iterator)
+    timer = threading.Timer(FIRST_CHUNK_S, context.cancel) if context is not None else None
+    if timer is not None:
+        timer.daemon = True
+        timer.start()
     try:
         first = parse(pb.UpdateChunk, next(iterator))
     except StopIteration:
         raise Rejected(grpc.StatusCode.INVALID_ARGUMENT, "empty update stream: send a header chunk first") from None
+    finally:
+        if timer is not None:
+            timer.cancel()
     if not first.HasField("header"):
         raise Rejected(grpc.StatusCode.INVALID_ARGUMENT, "the first chunk of an update must carry its header")
     header = first.header
@@ -172,14 +214,15 @@ def tensor_chunks(array: np.ndarray) -> Iterator[pb.TensorChunk]:
     """Yield a tensor as chunks, the header first."""
     dtype, shape, data = to_wire(array)
     for i, piece in enumerate(split_chunks(data)):
-        header = pb.TensorHeader(dtype=dtype, shape=shape) if i == 0 else None
+        header = pb.TensorHeader(dtype=dtype, shape=shape, protocol_version=PROTOCOL_VERSION) if i == 0 else None
         yield pb.TensorChunk(header=header, data=piece)
 
 
-def read_tensor(chunks: Iterable[pb.TensorChunk], num_parameters: int) -> np.ndarray:
-    """Return the tensor carried by a stream of TensorChunk messages (validated)."""
+def read_tensor(chunks: Iterable[pb.TensorChunk], num_parameters: int, peer: str = "the server") -> np.ndarray:
+    """Return the tensor carried by a stream of TensorChunk messages (validated, its protocol checked)."""
     iterator = iter(chunks)
     first = next(iterator)
+    check_reply(first.header.protocol_version, peer)
     pieces = (c.data for c in iterator)
     return from_wire(first.header.dtype, first.header.shape, _prepend(first.data, pieces),
                      expected_shape=(num_parameters,))

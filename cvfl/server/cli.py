@@ -9,6 +9,8 @@ os.environ.setdefault("GRPC_VERBOSITY", "NONE")
 
 import json
 import logging
+import math
+import signal
 import sys
 import threading
 import time
@@ -18,7 +20,7 @@ import typer
 
 from cvfl.common import cli_options as opt
 from cvfl.common.config import dumps_config
-from cvfl.common.errors import CvflError
+from cvfl.common.errors import CvflError, QuorumLost
 from cvfl.common.memory import memory_line
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False,
@@ -43,23 +45,38 @@ def serve(
     out: opt.Out = Path("runs/server"),
     resume: opt.Resume = False,
     force: opt.Force = False,
+    tls_dir: opt.TlsDir = None,
+    tls_ca: opt.TlsCa = None,
+    tls_cert: opt.TlsCert = None,
+    tls_key: opt.TlsKey = None,
+    tls_crl: opt.TlsCrl = None,
+    insecure: opt.Insecure = False,
     events: bool = typer.Option(False, help="Print one JSON line per event on stdout (for cvfl launch)."),
     log_level: str = typer.Option("WARNING", help="Python logging level."),
 ) -> None:
-    """Run the CVFL round engine against remote cvfl-vehicle processes (waits for --vehicles to join)."""
+    """Run the CVFL round engine against remote cvfl-vehicle processes (waits for --vehicles to join).
+
+    Over mutual TLS (--tls-dir or --tls-ca/--tls-cert/--tls-key) every vehicle is the one
+    its certificate names; SIGHUP re-reads the revocation list and ends revoked sessions.
+    """
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(name)s %(message)s", stream=sys.stderr)
     cfg = opt.resolve(config, set_, data_dir, scenario=scenario, dataset=dataset, model=model, algorithm=algorithm,
                       shift=shift, rounds=rounds, vehicles=vehicles, seed=seed, time_scale=time_scale)
+    tls = opt.tls_material(tls_dir, tls_ca, tls_cert, tls_key, tls_crl, insecure, server=True)
     from cvfl.server.outputs import RunOutputs
 
     # --out first: a directory in use, read-only or holding a run fails before anyone joins
     with RunOutputs(out, opt.output_mode(resume, force), cfg) as outputs:
-        _serve(cfg, listen, outputs, events)
+        _serve(cfg, listen, outputs, events, tls)
 
 
-def _serve(cfg, listen: str, outputs, events: bool) -> None:
+def _serve(cfg, listen: str, outputs, events: bool, tls) -> None:
+    from cvfl.common.guard import Gate
     from cvfl.server.runner import build_engine, prepare_run, run_engine
     from cvfl.server.service import RemoteFleet, serve as start
+
+    log = logging.getLogger("cvfl.server")
+    quorum = max(1, math.ceil(cfg.network.quorum * cfg.run.vehicles - 1e-9))
 
     started = time.perf_counter()
     out = outputs.directory
@@ -73,20 +90,24 @@ def _serve(cfg, listen: str, outputs, events: bool) -> None:
              "vehicles": [[p.vehicle_id, p.role, p.head_id] for p in plan.vehicles]},
             None),
         on_join=lambda vehicle_id: emit({"event": "joined", "vehicle": vehicle_id}, None),
+        gate=Gate(tls=tls is not None, max_call_s=cfg.network.grace_s, revoked=tls.revoked() if tls else frozenset()),
+        quorum=quorum,
     )
-    try:
-        server, port = start(fleet, listen, cfg.network.max_message_bytes)
-    except (OSError, RuntimeError) as exc:
-        raise CvflError(f"cannot listen on {listen}: {exc}") from None
+    server, port = start(fleet, listen, cfg.network.max_message_bytes, tls)
+    if tls is not None:
+        signal.signal(signal.SIGHUP, lambda *_: _reload_revocations(tls, fleet, log))
+    else:
+        log.warning("serving in plaintext (--insecure): anyone who reaches %s can act as any vehicle", listen)
     host = listen.rsplit(":", 1)[0]
     emit({"event": "listening", "address": f"{host}:{port}"}, f"cvfl-server listening on {host}:{port}; "
          f"waiting for {cfg.run.vehicles} vehicles")
     try:
         joined = fleet.wait_for_vehicles(cfg.run.vehicles, cfg.network.join_timeout_s)
-        if not joined:
-            raise CvflError(f"no vehicle joined within network.join_timeout_s = {cfg.network.join_timeout_s} s")
+        if len(joined) < quorum:
+            raise QuorumLost(f"{len(joined)} of {cfg.run.vehicles} vehicles joined within network.join_timeout_s = "
+                             f"{cfg.network.join_timeout_s:g} s; network.quorum needs {quorum}")
         if len(joined) < cfg.run.vehicles:
-            logging.getLogger("cvfl.server").warning(
+            log.warning(
                 "starting short of vehicles: %d of %d joined within network.join_timeout_s = %g s",
                 len(joined), cfg.run.vehicles, cfg.network.join_timeout_s)
         emit({"event": "started", "vehicles": len(joined)},
@@ -101,7 +122,18 @@ def _serve(cfg, listen: str, outputs, events: bool) -> None:
     finally:
         fleet.shutdown()
         server.stop(grace=2.0).wait()
-        logging.getLogger("cvfl.server").warning(memory_line("server"))
+        log.info(memory_line("server"))
+
+
+def _reload_revocations(tls, fleet, log) -> None:
+    """SIGHUP: re-read the CA's revocation list; end the sessions of vehicles whose certificate it names."""
+    try:
+        revoked = tls.revoked()
+    except CvflError as exc:
+        log.error("revocation list not reloaded (the old one stays): %s", exc)
+        return
+    cut = fleet.revoke(revoked)
+    log.warning("revocation list reloaded: %d revoked certificate(s); sessions ended: %s", len(revoked), cut or "none")
 
 
 def _emitter(events: bool):

@@ -17,6 +17,7 @@ import torch
 
 from cvfl.common.channel import RadioParams
 from cvfl.common.config import Config, dumps_config
+from cvfl.common.errors import QuorumLost
 from cvfl.common.models import get_flat, serialized_size_bits, set_flat
 from cvfl.common.mobility import FreewayParams
 from cvfl.common.population import Population, make_population
@@ -144,22 +145,33 @@ def run_engine(
             first_round, previous = engine.restore(outputs.checkpoint), list(outputs.previous_metrics)
         outputs.write_atomic("config.toml", dumps_config(config))
 
+    history = list(previous)
+
     def record(metrics: dict) -> None:
+        history.append(metrics)
         if outputs is not None:
             outputs.append_metrics(metrics)
             outputs.save_checkpoint(engine.checkpoint())
         if on_round is not None:
             on_round(metrics)
 
-    history = previous + engine.run(record, first_round=first_round)
-    joined = config.run.vehicles if vehicles_joined is None else vehicles_joined
-    summary = summarize(history, time.perf_counter() - started, joined, config.run.vehicles) | {
-        "vehicles_lost": int(vehicles_lost()) if vehicles_lost is not None else 0,
-        "resumed_from_round": first_round - 1,
-    }
-    if outputs is not None:
-        outputs.write_atomic("summary.json", json.dumps(summary, indent=2) + "\n")
-    return history, summary
+    def finish(status: str) -> dict:
+        joined = config.run.vehicles if vehicles_joined is None else vehicles_joined
+        summary = summarize(history, time.perf_counter() - started, joined, config.run.vehicles) | {
+            "vehicles_lost": int(vehicles_lost()) if vehicles_lost is not None else 0,
+            "resumed_from_round": first_round - 1,
+            "status": status,
+        }
+        if outputs is not None:
+            outputs.write_atomic("summary.json", json.dumps(summary, indent=2) + "\n")
+        return summary
+
+    try:
+        engine.run(record, first_round=first_round)
+    except QuorumLost:
+        finish("quorum lost")  # the rounds so far stay resumable (--resume) once enough vehicles are back
+        raise
+    return history, finish("complete")
 
 
 def strip_timing(metrics: dict) -> dict:

@@ -6,6 +6,12 @@ instruction carries each planned vehicle's own plan. Every wait has a deadline
 (``network.grace_s``), so a silent, slow or vanished vehicle never stalls a round.
 The server decides what is on time from the emulated timeline it planned; it does
 not trust a sender's claims about itself.
+
+Every call passes a :class:`~cvfl.common.guard.Gate` first. With TLS a caller speaks
+only for the vehicle its certificate names; each vehicle has one live session (a
+second Subscribe is refused, and only the caller's own stream ends its session);
+refusals tell a caller only about its own messages — what concerns other
+vehicles stays in the server's log.
 """
 
 from __future__ import annotations
@@ -20,6 +26,9 @@ import grpc
 import numpy as np
 
 from cvfl.common.aggregation import Update
+from cvfl.common.errors import QuorumLost
+from cvfl.common.guard import CALLS_PER_CALLER, Caller, Gate, authorize
+from cvfl.common.tls import Tls, bind
 from cvfl.common.wire import (
     PROTOCOL_VERSION,
     Rejected,
@@ -28,6 +37,7 @@ from cvfl.common.wire import (
     parse,
     read_update,
     reported_losses,
+    server_options,
     server_stream,
     tensor_chunks,
     unary,
@@ -46,6 +56,7 @@ class VehicleLink:
 
     vehicle_id: int
     v2v_address: str
+    serial: int | None = None  # its certificate's, with TLS (revocation closes the session)
     instructions: queue.Queue = field(default_factory=queue.Queue)
     connected: bool = False  # subscribed now
     gone: bool = False  # its subscription ended: the id is free again
@@ -57,7 +68,8 @@ class RemoteFleet:
     def __init__(self, config_toml: str, num_parameters: int, num_classes: int, vehicles: int,
                  grace_s: float, max_message_bytes: int, time_scale: float = 0.0,
                  on_plan: Callable[[RoundPlan], None] | None = None,
-                 on_join: Callable[[int], None] | None = None) -> None:
+                 on_join: Callable[[int], None] | None = None, gate: Gate | None = None,
+                 quorum: int = 1) -> None:
         self.config_toml = config_toml
         self.num_parameters = num_parameters
         self.num_classes = num_classes
@@ -76,17 +88,17 @@ class RemoteFleet:
         self.time_scale = time_scale  # network.time_scale: vehicles wait the emulated durations × this
         self.on_plan = on_plan  # called with each RoundPlan before its instructions go out
         self.on_join = on_join  # called with the id of each vehicle that (re)subscribes
+        self.gate = gate or Gate(tls=False, max_call_s=grace_s)
+        self.quorum = quorum  # fewer vehicles connected than this when a round starts: the run ends
 
     # -- gRPC -----------------------------------------------------------------
 
     def handlers(self) -> list[grpc.GenericRpcHandler]:
+        kinds = {"Join": (unary, self._join, pb.JoinReply), "Subscribe": (server_stream, self._subscribe, pb.Instruction),
+                 "FetchModel": (server_stream, self._fetch_model, pb.TensorChunk),
+                 "ReportFeedback": (unary, self._report_feedback, pb.Ack), "Upload": (client_stream, self._upload, pb.Ack)}
         return [grpc.method_handlers_generic_handler("cvfl.v1.Mec", {
-            "Join": unary(self._join, pb.JoinReply),
-            "Subscribe": server_stream(self._subscribe, pb.Instruction),
-            "FetchModel": server_stream(self._fetch_model, pb.TensorChunk),
-            "ReportFeedback": unary(self._report_feedback, pb.Ack),
-            "Upload": client_stream(self._upload, pb.Ack),
-        })]
+            name: kind(handler, reply, self.gate, name) for name, (kind, handler, reply) in kinds.items()})]
 
     def _known(self, vehicle_id: int) -> VehicleLink:
         link = self.links.get(vehicle_id)
@@ -94,9 +106,11 @@ class RemoteFleet:
             raise Rejected(grpc.StatusCode.NOT_FOUND, f"unknown vehicle id {vehicle_id}: call Join first")
         return link
 
-    def _join(self, raw: bytes, context) -> pb.JoinReply:
+    def _join(self, raw: bytes, context, caller: Caller) -> pb.JoinReply:
         request = parse(pb.JoinRequest, raw)
         check_protocol(request.protocol_version, f"vehicle {request.vehicle_id}")
+        if caller.vehicle_id is not None and request.vehicle_id != -1:
+            authorize(caller, request.vehicle_id)
         host, _, port = request.v2v_address.rpartition(":")
         if not port.isdigit():
             raise Rejected(grpc.StatusCode.INVALID_ARGUMENT,
@@ -104,7 +118,7 @@ class RemoteFleet:
         if host in ("", "0.0.0.0", "[::]"):
             host = peer_host(context.peer())  # reachable at the address it called from
         with self._cond:
-            vehicle_id = request.vehicle_id
+            vehicle_id = request.vehicle_id if caller.vehicle_id is None else caller.vehicle_id  # TLS: the certificate's
             if vehicle_id == -1:
                 free = [k for k in range(self.max_vehicles) if k not in self.links or self.links[k].gone]
                 if not free:
@@ -114,19 +128,24 @@ class RemoteFleet:
                 raise Rejected(grpc.StatusCode.INVALID_ARGUMENT,
                                f"vehicle id {vehicle_id} is out of range: this run has ids 0..{self.max_vehicles - 1}")
             old = self.links.get(vehicle_id)
-            if old is not None:
-                old.instructions.put(None)  # end a previous incarnation's subscription
-            self.links[vehicle_id] = VehicleLink(vehicle_id, f"{host}:{port}")
+            if old is not None and old.connected:  # a restarted vehicle is admitted once its old stream is gone
+                raise Rejected(grpc.StatusCode.ALREADY_EXISTS, f"vehicle {vehicle_id} has a live session already")
+            self.links[vehicle_id] = VehicleLink(vehicle_id, f"{host}:{port}", caller.serial)
             self._cond.notify_all()
         log.info("vehicle %d joined (V2V at %s:%s)", vehicle_id, host, port)
         return pb.JoinReply(protocol_version=PROTOCOL_VERSION, config_toml=self.config_toml,
                             num_parameters=self.num_parameters, vehicle_id=vehicle_id)
 
-    def _subscribe(self, raw: bytes, context) -> Iterator[pb.Instruction]:
+    def _subscribe(self, raw: bytes, context, caller: Caller) -> Iterator[pb.Instruction]:
         request = parse(pb.SubscribeRequest, raw)
         check_protocol(request.protocol_version, f"vehicle {request.vehicle_id}")
+        authorize(caller, request.vehicle_id)
         with self._cond:
             link = self._known(request.vehicle_id)
+            if link.connected:
+                raise Rejected(grpc.StatusCode.ALREADY_EXISTS, f"vehicle {link.vehicle_id} has a live session already")
+            if link.gone:  # each session starts with a Join: no stale wake-up of an ended stream lingers in its queue
+                raise Rejected(grpc.StatusCode.FAILED_PRECONDITION, f"vehicle {link.vehicle_id}: call Join first")
             link.connected = True
             self._cond.notify_all()
         if self.on_join is not None:
@@ -138,6 +157,7 @@ class RemoteFleet:
                 instruction = link.instructions.get()
                 if instruction is None:
                     return
+                instruction.protocol_version = PROTOCOL_VERSION
                 yield instruction
                 if instruction.kind == pb.Instruction.SHUTDOWN:
                     # Hold the stream until the vehicle closes it: that is its acknowledgement,
@@ -150,10 +170,13 @@ class RemoteFleet:
                 self._cond.notify_all()
             log.info("vehicle %d disconnected", link.vehicle_id)
 
-    def _fetch_model(self, raw: bytes, context) -> Iterator[pb.TensorChunk]:
+    def _fetch_model(self, raw: bytes, context, caller: Caller) -> Iterator[pb.TensorChunk]:
         request = parse(pb.FetchModelRequest, raw)
         check_protocol(request.protocol_version, "vehicle")
         with self._cond:
+            if caller.vehicle_id is not None and not self._is_connected(caller.vehicle_id):
+                log.warning("refused FetchModel: vehicle %d has no session", caller.vehicle_id)
+                raise Rejected(grpc.StatusCode.PERMISSION_DENIED, "not authorized: join the run first")
             self._check_round(request.round)
             if not 0 <= request.model_version < len(self.versions):
                 raise Rejected(grpc.StatusCode.NOT_FOUND,
@@ -167,9 +190,10 @@ class RemoteFleet:
         if round_index > self.round:
             raise Rejected(grpc.StatusCode.FAILED_PRECONDITION, f"future round {round_index}: the server is in round {self.round}")
 
-    def _report_feedback(self, raw: bytes, context) -> pb.Ack:
+    def _report_feedback(self, raw: bytes, context, caller: Caller) -> pb.Ack:
         request = parse(pb.Feedback, raw)
         check_protocol(request.protocol_version, f"vehicle {request.vehicle_id}")
+        authorize(caller, request.vehicle_id)
         with self._cond:
             self._known(request.vehicle_id)
             self._check_round(request.round)
@@ -191,12 +215,13 @@ class RemoteFleet:
                 request.vehicle_id, int(request.num_samples), histogram, float(request.batch_seconds), preferences)
             self.samples[request.vehicle_id] = int(request.num_samples)
             self._cond.notify_all()
-        return pb.Ack(detail="feedback recorded")
+        return pb.Ack(detail="feedback recorded", protocol_version=PROTOCOL_VERSION)
 
-    def _upload(self, raw_iterator, context) -> pb.Ack:
-        header, read_tensor = read_update(raw_iterator, self.num_parameters, self.max_bytes)
+    def _upload(self, raw_iterator, context, caller: Caller) -> pb.Ack:
+        header, read_tensor = read_update(raw_iterator, self.num_parameters, self.max_bytes, context)
         sender = header.vehicle_id
         check_protocol(header.protocol_version, f"vehicle {sender}")
+        authorize(caller, sender)
         with self._cond:
             self._known(sender)
             self._check_round(header.round)
@@ -232,19 +257,22 @@ class RemoteFleet:
                 raise Rejected(grpc.StatusCode.DEADLINE_EXCEEDED,
                                f"deadline missed: vehicle {sender}'s upload arrives at emulated {plan.arrival_s:.3f} s, "
                                f"after its deadline {plan.deadline_s:.3f} s")
-        return pb.Ack(detail=f"update of {len(contributors)} vehicle(s) received")
+        return pb.Ack(detail=f"update of {len(contributors)} vehicle(s) received", protocol_version=PROTOCOL_VERSION)
 
     def _check_contributors(self, plan: VehiclePlan, contributors: tuple[int, ...], num_samples: int) -> None:
         allowed = {plan.vehicle_id, *plan.members}
         if not contributors or contributors[0] != plan.vehicle_id or len(set(contributors)) != len(contributors) \
                 or not set(contributors) <= allowed:
+            log.warning("refused upload of %d: contributors %s, planned members %s", plan.vehicle_id,
+                        list(contributors), sorted(plan.members))
             raise Rejected(grpc.StatusCode.INVALID_ARGUMENT,
-                           f"contributors {list(contributors)} must start with the sender {plan.vehicle_id} and "
-                           f"name only its planned members {sorted(plan.members)}")
+                           "contributors must start with the sender and name only its planned members, each once")
         expected = sum(self.samples.get(c, 0) for c in contributors)
         if num_samples != expected:
+            log.warning("refused upload of %d: num_samples %d, contributors' Step 1 total %d", plan.vehicle_id,
+                        num_samples, expected)
             raise Rejected(grpc.StatusCode.INVALID_ARGUMENT,
-                           f"num_samples {num_samples} is not the contributors' total {expected} (from their Step 1 feedback)")
+                           "num_samples is not the total its contributors reported in Step 1")
 
     # -- the engine's side (Fleet) ------------------------------------------------
 
@@ -285,6 +313,7 @@ class RemoteFleet:
             self.uploads = {}
 
     def execute(self, plan: RoundPlan, versions: Sequence[np.ndarray]) -> RoundOutcome:
+        self._await_quorum(plan.round_index)
         if self.on_plan is not None:
             self.on_plan(plan)
         self.open_round(plan, versions)
@@ -305,6 +334,24 @@ class RemoteFleet:
             self._cond.wait_for(done, timeout=self.time_scale * emulated_s + self.grace_s)
             self.phase = "idle"
             return settle(plan, self.uploads)
+
+    def _await_quorum(self, round_index: int) -> None:
+        """Raise QuorumLost unless ``quorum`` vehicles are connected (or come back within the grace)."""
+        with self._cond:
+            if self._cond.wait_for(lambda: len(self._connected()) >= self.quorum, timeout=self.grace_s):
+                return
+            connected = len(self._connected())
+        raise QuorumLost(f"quorum lost in round {round_index}: {connected} of {self.max_vehicles} vehicles connected, "
+                         f"network.quorum needs {self.quorum}")
+
+    def revoke(self, revoked: frozenset[int]) -> list[int]:
+        """Refuse these certificate serials from now on and end their sessions; return the vehicles cut off."""
+        self.gate.revoke(revoked)
+        with self._cond:
+            cut = sorted(k for k, link in self.links.items() if link.serial in revoked and link.connected)
+            for k in cut:
+                self.links[k].instructions.put(None)
+        return cut
 
     def _is_connected(self, vehicle_id: int) -> bool:
         link = self.links.get(vehicle_id)
@@ -337,17 +384,20 @@ def peer_host(peer: str) -> str:
     return address.rsplit(":", 1)[0]
 
 
-def serve(fleet: RemoteFleet, listen: str, max_message_bytes: int, extra_workers: int = 16) -> tuple[grpc.Server, int]:
-    """Start the gRPC server on ``listen`` (port 0 = any free port); return it and the bound port."""
+def serve(fleet: RemoteFleet, listen: str, max_message_bytes: int, tls: Tls | None = None,
+          extra_workers: int = 16) -> tuple[grpc.Server, int]:
+    """Start the gRPC server on ``listen`` (port 0 = any free port, over mTLS with ``tls``); return it and the port.
+
+    The pool has a worker for every call the fleet's vehicles may hold at once (their
+    session and :data:`~cvfl.common.guard.CALLS_PER_CALLER` more each); calls beyond the
+    pool are refused, not queued. CvflError when the port is taken (one server per port).
+    """
     from concurrent.futures import ThreadPoolExecutor
 
-    from cvfl.common.wire import channel_options
-
-    server = grpc.server(ThreadPoolExecutor(max_workers=2 * fleet.max_vehicles + extra_workers),
-                         handlers=fleet.handlers(), options=channel_options(max_message_bytes))
-    port = server.add_insecure_port(listen)
-    if port == 0:
-        raise OSError(f"cannot listen on {listen}")
+    workers = fleet.max_vehicles * (CALLS_PER_CALLER + 1) + extra_workers
+    server = grpc.server(ThreadPoolExecutor(max_workers=workers), handlers=fleet.handlers(),
+                         options=server_options(max_message_bytes), maximum_concurrent_rpcs=workers)
+    port = bind(server, listen, tls)
     server.start()
     return server, port
 

@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x12\x63vfl/v1/cvfl.proto\x12\x07\x63vfl.v1\",\n\x0cTensorHeader\x12\r\n\x05\x64type\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\"P\n\x0bJoinRequest\x12\x18\n\x10protocol_version\x18\x01 \x01(\x05\x12\x12\n\nvehicle_id\x18\x02 \x01(\x05\x12\x13\n\x0bv2v_address\x18\x03 \x01(\t\"f\n\tJoinReply\x12\x18\n\x10protocol_version\x18\x01 \x01(\x05\x12\x13\n\x0b\x63onfig_toml\x18\x02 \x01(\t\x12\x16\n\x0enum_parameters\x18\x03 \x01(\x03\x12\x12\n\nvehicle_id\x18\x04 \x01(\x05\"@\n\x10SubscribeRequest\x12\x18\n\x10protocol_version\x18\x01 \x01(\x05\x12\x12\n\nvehicle_id\x18\x02 \x01(\x05\"\\\n\nMemberSlot\x12\x12\n\nvehicle_id\x18\x01 \x01(\x05\x12\x11\n\tarrival_s\x18\x02 \x01(\x01\x12\x12\n\ndeadline_s\x18\x03 \x01(\x01\x12\x13\n\x0bnum_samples\x18\x04 \x01(\x03\"\xfc\x01\n\x04Plan\x12\x0c\n\x04role\x18\x01 \x01(\t\x12\x15\n\rmodel_version\x18\x02 \x01(\x05\x12\x0f\n\x07head_id\x18\x03 \x01(\x05\x12\x14\n\x0chead_address\x18\x04 \x01(\t\x12$\n\x07members\x18\x05 \x03(\x0b\x32\x13.cvfl.v1.MemberSlot\x12\x17\n\x0fresource_blocks\x18\x06 \x03(\x05\x12\x0f\n\x07ready_s\x18\x07 \x01(\x01\x12\x11\n\tarrival_s\x18\x08 \x01(\x01\x12\x12\n\ndeadline_s\x18\t \x01(\x01\x12\x1a\n\x12\x63ollect_deadline_s\x18\n \x01(\x01\x12\x15\n\rmember_wait_s\x18\x0b \x01(\x01\"\xbd\x01\n\x0bInstruction\x12\'\n\x04kind\x18\x01 \x01(\x0e\x32\x19.cvfl.v1.Instruction.Kind\x12\r\n\x05round\x18\x02 \x01(\x05\x12\x14\n\x0cnum_versions\x18\x03 \x01(\x05\x12\x1b\n\x04plan\x18\x04 \x01(\x0b\x32\r.cvfl.v1.Plan\"C\n\x04Kind\x12\x14\n\x10KIND_UNSPECIFIED\x10\x00\x12\x0c\n\x08\x45VALUATE\x10\x01\x12\t\n\x05TRAIN\x10\x02\x12\x0c\n\x08SHUTDOWN\x10\x03\"S\n\x11\x46\x65tchModelRequest\x12\x18\n\x10protocol_version\x18\x01 \x01(\x05\x12\r\n\x05round\x18\x02 \x01(\x05\x12\x15\n\rmodel_version\x18\x03 \x01(\x05\"B\n\x0bTensorChunk\x12%\n\x06header\x18\x01 \x01(\x0b\x32\x15.cvfl.v1.TensorHeader\x12\x0c\n\x04\x64\x61ta\x18\x02 \x01(\x0c\"\xa1\x01\n\x08\x46\x65\x65\x64\x62\x61\x63k\x12\x18\n\x10protocol_version\x18\x01 \x01(\x05\x12\x12\n\nvehicle_id\x18\x02 \x01(\x05\x12\r\n\x05round\x18\x03 \x01(\x05\x12\x13\n\x0bnum_samples\x18\x04 \x01(\x03\x12\x17\n\x0flabel_histogram\x18\x05 \x03(\x03\x12\x15\n\rbatch_seconds\x18\x06 \x01(\x01\x12\x13\n\x0bpreferences\x18\x07 \x03(\x01\"\x15\n\x03\x41\x63k\x12\x0e\n\x06\x64\x65tail\x18\x01 \x01(\t\"\xfa\x01\n\x0cUpdateHeader\x12\x18\n\x10protocol_version\x18\x01 \x01(\x05\x12\x12\n\nvehicle_id\x18\x02 \x01(\x05\x12\r\n\x05round\x18\x03 \x01(\x05\x12\x15\n\rmodel_version\x18\x04 \x01(\x05\x12\x13\n\x0bnum_samples\x18\x05 \x01(\x03\x12\x14\n\x0c\x63ontributors\x18\x06 \x03(\x05\x12\x12\n\ntrain_loss\x18\x07 \x01(\x01\x12%\n\x06tensor\x18\x08 \x01(\x0b\x32\x15.cvfl.v1.TensorHeader\x12\x19\n\x11member_losses_ids\x18\t \x03(\x05\x12\x15\n\rmember_losses\x18\n \x03(\x01\"B\n\x0bUpdateChunk\x12%\n\x06header\x18\x01 \x01(\x0b\x32\x15.cvfl.v1.UpdateHeader\x12\x0c\n\x04\x64\x61ta\x18\x02 \x01(\x0c\x32\x9c\x02\n\x03Mec\x12\x30\n\x04Join\x12\x14.cvfl.v1.JoinRequest\x1a\x12.cvfl.v1.JoinReply\x12>\n\tSubscribe\x12\x19.cvfl.v1.SubscribeRequest\x1a\x14.cvfl.v1.Instruction0\x01\x12@\n\nFetchModel\x12\x1a.cvfl.v1.FetchModelRequest\x1a\x14.cvfl.v1.TensorChunk0\x01\x12\x31\n\x0eReportFeedback\x12\x11.cvfl.v1.Feedback\x1a\x0c.cvfl.v1.Ack\x12.\n\x06Upload\x12\x14.cvfl.v1.UpdateChunk\x1a\x0c.cvfl.v1.Ack(\x01\x32\x35\n\x03V2V\x12.\n\x06Submit\x12\x14.cvfl.v1.UpdateChunk\x1a\x0c.cvfl.v1.Ack(\x01\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x12\x63vfl/v1/cvfl.proto\x12\x07\x63vfl.v1\"F\n\x0cTensorHeader\x12\r\n\x05\x64type\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\x18\n\x10protocol_version\x18\x03 \x01(\x05\"P\n\x0bJoinRequest\x12\x18\n\x10protocol_version\x18\x01 \x01(\x05\x12\x12\n\nvehicle_id\x18\x02 \x01(\x05\x12\x13\n\x0bv2v_address\x18\x03 \x01(\t\"f\n\tJoinReply\x12\x18\n\x10protocol_version\x18\x01 \x01(\x05\x12\x13\n\x0b\x63onfig_toml\x18\x02 \x01(\t\x12\x16\n\x0enum_parameters\x18\x03 \x01(\x03\x12\x12\n\nvehicle_id\x18\x04 \x01(\x05\"@\n\x10SubscribeRequest\x12\x18\n\x10protocol_version\x18\x01 \x01(\x05\x12\x12\n\nvehicle_id\x18\x02 \x01(\x05\"\\\n\nMemberSlot\x12\x12\n\nvehicle_id\x18\x01 \x01(\x05\x12\x11\n\tarrival_s\x18\x02 \x01(\x01\x12\x12\n\ndeadline_s\x18\x03 \x01(\x01\x12\x13\n\x0bnum_samples\x18\x04 \x01(\x03\"\xfc\x01\n\x04Plan\x12\x0c\n\x04role\x18\x01 \x01(\t\x12\x15\n\rmodel_version\x18\x02 \x01(\x05\x12\x0f\n\x07head_id\x18\x03 \x01(\x05\x12\x14\n\x0chead_address\x18\x04 \x01(\t\x12$\n\x07members\x18\x05 \x03(\x0b\x32\x13.cvfl.v1.MemberSlot\x12\x17\n\x0fresource_blocks\x18\x06 \x03(\x05\x12\x0f\n\x07ready_s\x18\x07 \x01(\x01\x12\x11\n\tarrival_s\x18\x08 \x01(\x01\x12\x12\n\ndeadline_s\x18\t \x01(\x01\x12\x1a\n\x12\x63ollect_deadline_s\x18\n \x01(\x01\x12\x15\n\rmember_wait_s\x18\x0b \x01(\x01\"\xd7\x01\n\x0bInstruction\x12\'\n\x04kind\x18\x01 \x01(\x0e\x32\x19.cvfl.v1.Instruction.Kind\x12\r\n\x05round\x18\x02 \x01(\x05\x12\x18\n\x10protocol_version\x18\x05 \x01(\x05\x12\x14\n\x0cnum_versions\x18\x03 \x01(\x05\x12\x1b\n\x04plan\x18\x04 \x01(\x0b\x32\r.cvfl.v1.Plan\"C\n\x04Kind\x12\x14\n\x10KIND_UNSPECIFIED\x10\x00\x12\x0c\n\x08\x45VALUATE\x10\x01\x12\t\n\x05TRAIN\x10\x02\x12\x0c\n\x08SHUTDOWN\x10\x03\"S\n\x11\x46\x65tchModelRequest\x12\x18\n\x10protocol_version\x18\x01 \x01(\x05\x12\r\n\x05round\x18\x02 \x01(\x05\x12\x15\n\rmodel_version\x18\x03 \x01(\x05\"B\n\x0bTensorChunk\x12%\n\x06header\x18\x01 \x01(\x0b\x32\x15.cvfl.v1.TensorHeader\x12\x0c\n\x04\x64\x61ta\x18\x02 \x01(\x0c\"\xa1\x01\n\x08\x46\x65\x65\x64\x62\x61\x63k\x12\x18\n\x10protocol_version\x18\x01 \x01(\x05\x12\x12\n\nvehicle_id\x18\x02 \x01(\x05\x12\r\n\x05round\x18\x03 \x01(\x05\x12\x13\n\x0bnum_samples\x18\x04 \x01(\x03\x12\x17\n\x0flabel_histogram\x18\x05 \x03(\x03\x12\x15\n\rbatch_seconds\x18\x06 \x01(\x01\x12\x13\n\x0bpreferences\x18\x07 \x03(\x01\"/\n\x03\x41\x63k\x12\x0e\n\x06\x64\x65tail\x18\x01 \x01(\t\x12\x18\n\x10protocol_version\x18\x02 \x01(\x05\"\xfa\x01\n\x0cUpdateHeader\x12\x18\n\x10protocol_version\x18\x01 \x01(\x05\x12\x12\n\nvehicle_id\x18\x02 \x01(\x05\x12\r\n\x05round\x18\x03 \x01(\x05\x12\x15\n\rmodel_version\x18\x04 \x01(\x05\x12\x13\n\x0bnum_samples\x18\x05 \x01(\x03\x12\x14\n\x0c\x63ontributors\x18\x06 \x03(\x05\x12\x12\n\ntrain_loss\x18\x07 \x01(\x01\x12%\n\x06tensor\x18\x08 \x01(\x0b\x32\x15.cvfl.v1.TensorHeader\x12\x19\n\x11member_losses_ids\x18\t \x03(\x05\x12\x15\n\rmember_losses\x18\n \x03(\x01\"B\n\x0bUpdateChunk\x12%\n\x06header\x18\x01 \x01(\x0b\x32\x15.cvfl.v1.UpdateHeader\x12\x0c\n\x04\x64\x61ta\x18\x02 \x01(\x0c\x32\x9c\x02\n\x03Mec\x12\x30\n\x04Join\x12\x14.cvfl.v1.JoinRequest\x1a\x12.cvfl.v1.JoinReply\x12>\n\tSubscribe\x12\x19.cvfl.v1.SubscribeRequest\x1a\x14.cvfl.v1.Instruction0\x01\x12@\n\nFetchModel\x12\x1a.cvfl.v1.FetchModelRequest\x1a\x14.cvfl.v1.TensorChunk0\x01\x12\x31\n\x0eReportFeedback\x12\x11.cvfl.v1.Feedback\x1a\x0c.cvfl.v1.Ack\x12.\n\x06Upload\x12\x14.cvfl.v1.UpdateChunk\x1a\x0c.cvfl.v1.Ack(\x01\x32\x35\n\x03V2V\x12.\n\x06Submit\x12\x14.cvfl.v1.UpdateChunk\x1a\x0c.cvfl.v1.Ack(\x01\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -32,35 +32,35 @@ _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'cvfl.v1.cvfl_pb2', _globals
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_TENSORHEADER']._serialized_start=31
-  _globals['_TENSORHEADER']._serialized_end=75
-  _globals['_JOINREQUEST']._serialized_start=77
-  _globals['_JOINREQUEST']._serialized_end=157
-  _globals['_JOINREPLY']._serialized_start=159
-  _globals['_JOINREPLY']._serialized_end=261
-  _globals['_SUBSCRIBEREQUEST']._serialized_start=263
-  _globals['_SUBSCRIBEREQUEST']._serialized_end=327
-  _globals['_MEMBERSLOT']._serialized_start=329
-  _globals['_MEMBERSLOT']._serialized_end=421
-  _globals['_PLAN']._serialized_start=424
-  _globals['_PLAN']._serialized_end=676
-  _globals['_INSTRUCTION']._serialized_start=679
-  _globals['_INSTRUCTION']._serialized_end=868
-  _globals['_INSTRUCTION_KIND']._serialized_start=801
-  _globals['_INSTRUCTION_KIND']._serialized_end=868
-  _globals['_FETCHMODELREQUEST']._serialized_start=870
-  _globals['_FETCHMODELREQUEST']._serialized_end=953
-  _globals['_TENSORCHUNK']._serialized_start=955
-  _globals['_TENSORCHUNK']._serialized_end=1021
-  _globals['_FEEDBACK']._serialized_start=1024
-  _globals['_FEEDBACK']._serialized_end=1185
-  _globals['_ACK']._serialized_start=1187
-  _globals['_ACK']._serialized_end=1208
-  _globals['_UPDATEHEADER']._serialized_start=1211
-  _globals['_UPDATEHEADER']._serialized_end=1461
-  _globals['_UPDATECHUNK']._serialized_start=1463
-  _globals['_UPDATECHUNK']._serialized_end=1529
-  _globals['_MEC']._serialized_start=1532
-  _globals['_MEC']._serialized_end=1816
-  _globals['_V2V']._serialized_start=1818
-  _globals['_V2V']._serialized_end=1871
+  _globals['_TENSORHEADER']._serialized_end=101
+  _globals['_JOINREQUEST']._serialized_start=103
+  _globals['_JOINREQUEST']._serialized_end=183
+  _globals['_JOINREPLY']._serialized_start=185
+  _globals['_JOINREPLY']._serialized_end=287
+  _globals['_SUBSCRIBEREQUEST']._serialized_start=289
+  _globals['_SUBSCRIBEREQUEST']._serialized_end=353
+  _globals['_MEMBERSLOT']._serialized_start=355
+  _globals['_MEMBERSLOT']._serialized_end=447
+  _globals['_PLAN']._serialized_start=450
+  _globals['_PLAN']._serialized_end=702
+  _globals['_INSTRUCTION']._serialized_start=705
+  _globals['_INSTRUCTION']._serialized_end=920
+  _globals['_INSTRUCTION_KIND']._serialized_start=853
+  _globals['_INSTRUCTION_KIND']._serialized_end=920
+  _globals['_FETCHMODELREQUEST']._serialized_start=922
+  _globals['_FETCHMODELREQUEST']._serialized_end=1005
+  _globals['_TENSORCHUNK']._serialized_start=1007
+  _globals['_TENSORCHUNK']._serialized_end=1073
+  _globals['_FEEDBACK']._serialized_start=1076
+  _globals['_FEEDBACK']._serialized_end=1237
+  _globals['_ACK']._serialized_start=1239
+  _globals['_ACK']._serialized_end=1286
+  _globals['_UPDATEHEADER']._serialized_start=1289
+  _globals['_UPDATEHEADER']._serialized_end=1539
+  _globals['_UPDATECHUNK']._serialized_start=1541
+  _globals['_UPDATECHUNK']._serialized_end=1607
+  _globals['_MEC']._serialized_start=1610
+  _globals['_MEC']._serialized_end=1894
+  _globals['_V2V']._serialized_start=1896
+  _globals['_V2V']._serialized_end=1949
 # @@protoc_insertion_point(module_scope)

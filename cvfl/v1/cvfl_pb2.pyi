@@ -8,12 +8,14 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class TensorHeader(_message.Message):
-    __slots__ = ("dtype", "shape")
+    __slots__ = ("dtype", "shape", "protocol_version")
     DTYPE_FIELD_NUMBER: _ClassVar[int]
     SHAPE_FIELD_NUMBER: _ClassVar[int]
+    PROTOCOL_VERSION_FIELD_NUMBER: _ClassVar[int]
     dtype: str
     shape: _containers.RepeatedScalarFieldContainer[int]
-    def __init__(self, dtype: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ...) -> None: ...
+    protocol_version: int
+    def __init__(self, dtype: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ..., protocol_version: _Optional[int] = ...) -> None: ...
 
 class JoinRequest(_message.Message):
     __slots__ = ("protocol_version", "vehicle_id", "v2v_address")
@@ -84,7 +86,7 @@ class Plan(_message.Message):
     def __init__(self, role: _Optional[str] = ..., model_version: _Optional[int] = ..., head_id: _Optional[int] = ..., head_address: _Optional[str] = ..., members: _Optional[_Iterable[_Union[MemberSlot, _Mapping]]] = ..., resource_blocks: _Optional[_Iterable[int]] = ..., ready_s: _Optional[float] = ..., arrival_s: _Optional[float] = ..., deadline_s: _Optional[float] = ..., collect_deadline_s: _Optional[float] = ..., member_wait_s: _Optional[float] = ...) -> None: ...
 
 class Instruction(_message.Message):
-    __slots__ = ("kind", "round", "num_versions", "plan")
+    __slots__ = ("kind", "round", "protocol_version", "num_versions", "plan")
     class Kind(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
         __slots__ = ()
         KIND_UNSPECIFIED: _ClassVar[Instruction.Kind]
@@ -97,13 +99,15 @@ class Instruction(_message.Message):
     SHUTDOWN: Instruction.Kind
     KIND_FIELD_NUMBER: _ClassVar[int]
     ROUND_FIELD_NUMBER: _ClassVar[int]
+    PROTOCOL_VERSION_FIELD_NUMBER: _ClassVar[int]
     NUM_VERSIONS_FIELD_NUMBER: _ClassVar[int]
     PLAN_FIELD_NUMBER: _ClassVar[int]
     kind: Instruction.Kind
     round: int
+    protocol_version: int
     num_versions: int
     plan: Plan
-    def __init__(self, kind: _Optional[_Union[Instruction.Kind, str]] = ..., round: _Optional[int] = ..., num_versions: _Optional[int] = ..., plan: _Optional[_Union[Plan, _Mapping]] = ...) -> None: ...
+    def __init__(self, kind: _Optional[_Union[Instruction.Kind, str]] = ..., round: _Optional[int] = ..., protocol_version: _Optional[int] = ..., num_versions: _Optional[int] = ..., plan: _Optional[_Union[Plan, _Mapping]] = ...) -> None: ...
 
 class FetchModelRequest(_message.Message):
     __slots__ = ("protocol_version", "round", "model_version")
@@ -142,10 +146,12 @@ class Feedback(_message.Message):
     def __init__(self, protocol_version: _Optional[int] = ..., vehicle_id: _Optional[int] = ..., round: _Optional[int] = ..., num_samples: _Optional[int] = ..., label_histogram: _Optional[_Iterable[int]] = ..., batch_seconds: _Optional[float] = ..., preferences: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class Ack(_message.Message):
-    __slots__ = ("detail",)
+    __slots__ = ("detail", "protocol_version")
     DETAIL_FIELD_NUMBER: _ClassVar[int]
+    PROTOCOL_VERSION_FIELD_NUMBER: _ClassVar[int]
     detail: str
-    def __init__(self, detail: _Optional[str] = ...) -> None: ...
+    protocol_version: int
+    def __init__(self, detail: _Optional[str] = ..., protocol_version: _Optional[int] = ...) -> None: ...
 
 class UpdateHeader(_message.Message):
     __slots__ = ("protocol_version", "vehicle_id", "round", "model_version", "num_samples", "contributors", "train_loss", "tensor", "member_losses_ids", "member_losses")

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 
 import grpc
@@ -21,95 +22,131 @@ from cvfl.common.errors import CvflError
 from cvfl.common.memory import memory_line
 from cvfl.common.population import make_population
 from cvfl.common.task import load_task
-from cvfl.common.wire import PROTOCOL_VERSION, channel_options, read_tensor, update_chunks
+from cvfl.common.guard import Gate
+from cvfl.common.pki import vehicle_host_name
+from cvfl.common.tls import Tls, bind, open_channel
+from cvfl.common.wire import PROTOCOL_VERSION, channel_options, check_reply, read_tensor, server_options, update_chunks
 from cvfl.rounds.algorithm import load_algorithm
 from cvfl.v1 import cvfl_pb2 as pb
 from cvfl.v1 import cvfl_pb2_grpc as rpc
 from cvfl.vehicle.agent import VehicleAgent
+from cvfl.vehicle.allowed import check_code
 from cvfl.vehicle.v2v import HeadService
 
 log = logging.getLogger("cvfl.vehicle")
 
 
+TRANSIENT = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED, grpc.StatusCode.RESOURCE_EXHAUSTED,
+             grpc.StatusCode.CANCELLED)
+"""Refusals a vehicle retries: the server is away, busy, or cut the call short."""
+
+V2V_WORKERS = 64
+"""Calls a head's V2V service serves at once (each member may hold one upload stream)."""
+
+MAX_BYTES = 4 * 1024 * 1024
+
+
 class VehicleProcess:
-    """One vehicle process: serve V2V, join the MEC, then follow its instructions as a :class:`VehicleSession`."""
+    """One vehicle process: serve V2V, join the MEC, then follow its instructions as a :class:`VehicleSession`.
+
+    With ``tls`` both tiers are mutual TLS and ``vehicle_id`` must be the id its
+    certificate names (−1: that id). ``allow_tasks`` / ``allow_algorithms`` are the
+    plug-ins this vehicle agrees to run when the server's configuration names them.
+    """
 
     def __init__(self, server: str, vehicle_id: int, v2v_listen: str, v2v_advertise: str | None = None,
-                 data_dir: str | None = None, join_timeout_s: float = 300.0) -> None:
+                 data_dir: str | None = None, join_timeout_s: float = 300.0, tls: Tls | None = None,
+                 allow_tasks: Sequence[str] = (), allow_algorithms: Sequence[str] = ()) -> None:
         self.server_address = server
         self.vehicle_id = vehicle_id
         self.v2v_listen = v2v_listen
         self.v2v_advertise = v2v_advertise
         self.data_dir = data_dir
         self.join_timeout_s = join_timeout_s
+        self.tls = tls
+        self.allowed = (tuple(allow_tasks), tuple(allow_algorithms))
+        self.head_gate: Gate | None = None
 
     def run(self) -> None:
-        """Serve until the server says SHUTDOWN or goes away."""
-        max_bytes = 4 * 1024 * 1024
-        channel = grpc.insecure_channel(self.server_address, options=channel_options(max_bytes))
+        """Serve until the server says SHUTDOWN, or raise CvflError when it is gone for good."""
+        channel = open_channel(self.server_address, self.tls, channel_options(MAX_BYTES))
         mec = rpc.MecStub(channel)
         # The V2V port is bound before joining (its address is announced at join) and serves once we know who we are.
-        v2v = grpc.server(ThreadPoolExecutor(max_workers=8), options=channel_options(max_bytes))
+        v2v = grpc.server(ThreadPoolExecutor(max_workers=V2V_WORKERS), options=server_options(MAX_BYTES),
+                          maximum_concurrent_rpcs=V2V_WORKERS)
         try:
-            port = v2v.add_insecure_port(self.v2v_listen)
+            port = bind(v2v, self.v2v_listen, self.tls)
             host = self.v2v_listen.rsplit(":", 1)[0]
             address = self.v2v_advertise or f"{host}:{port}"
             try:
                 grpc.channel_ready_future(channel).result(timeout=2.0)
             except grpc.FutureTimeoutError:
                 log.warning("waiting for server %s (up to %.0f s)", self.server_address, self.join_timeout_s)
-            reply = mec.Join(pb.JoinRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id,
-                                            v2v_address=address), wait_for_ready=True, timeout=self.join_timeout_s)
-            vehicle_id = reply.vehicle_id  # the server assigns it when we asked with −1
+            reply = self._join(mec, self.vehicle_id, address, self.join_timeout_s,
+                               f"did not let this vehicle join within {self.join_timeout_s:g} s")
+            vehicle_id = reply.vehicle_id  # the server assigns it when we asked with −1 (with TLS: our certificate's)
             # Where the data set lies is this host's business, not the server's: its own --data-dir or the default lookup.
             config = loads_config(reply.config_toml, [f"run.data_dir={json.dumps(self.data_dir or '')}"])
+            check_code(config, *self.allowed)
             num_parameters = int(reply.num_parameters)
-            head = HeadService(vehicle_id, num_parameters, max_bytes, plan_wait_s=config.network.grace_s / 2)
+            self.head_gate = Gate(tls=self.tls is not None, max_call_s=config.network.grace_s,
+                                  revoked=self.tls.revoked() if self.tls else frozenset())
+            head = HeadService(vehicle_id, num_parameters, MAX_BYTES, plan_wait_s=config.network.grace_s / 2,
+                               gate=self.head_gate)
             v2v.add_generic_rpc_handlers(head.handlers())
             v2v.start()
-            session = VehicleSession(vehicle_id, config, mec, head, num_parameters)
+            session = VehicleSession(vehicle_id, config, mec, head, num_parameters, self.tls)
             log.info("vehicle %d joined, V2V at %s, %d samples", vehicle_id, address, session.agent.num_samples)
             while not session.follow():
-                self._rejoin(mec, vehicle_id, address, reply.config_toml, config.network.reconnect_s)
+                log.warning("vehicle %d: lost the server %s; rejoining for up to %.0f s", vehicle_id,
+                            self.server_address, config.network.reconnect_s)
+                again = self._join(mec, vehicle_id, address, config.network.reconnect_s,
+                                   f"did not come back within network.reconnect_s = {config.network.reconnect_s:g} s")
+                if again.config_toml != reply.config_toml:  # the run's identity: its whole resolved configuration
+                    raise CvflError(f"server {self.server_address} now runs another run (its configuration differs); "
+                                    f"start this vehicle again to join it")
+                log.warning("vehicle %d rejoined the run", vehicle_id)
         finally:
             v2v.stop(grace=1.0)
             channel.close()
-            log.warning(memory_line(f"vehicle {self.vehicle_id}"))
+            log.info(memory_line(f"vehicle {self.vehicle_id}"))
 
+    def reload_revocations(self) -> None:
+        """Refuse, as cluster-head, the certificates the CA's revocation list names now (SIGHUP)."""
+        if self.tls is not None and self.head_gate is not None:
+            try:
+                self.head_gate.revoke(self.tls.revoked())
+            except CvflError as exc:
+                log.error("vehicle %d: revocation list not reloaded (the old one stays): %s", self.vehicle_id, exc)
 
-    def _rejoin(self, mec: rpc.MecStub, vehicle_id: int, address: str, config_toml: str, reconnect_s: float) -> None:
-        """Join the same run again after the server went away; raise CvflError when it does not come back."""
-        log.warning("vehicle %d: server %s went away; rejoining for up to %.0f s", vehicle_id, self.server_address,
-                    reconnect_s)
-        deadline, pause_s = time.monotonic() + reconnect_s, 0.5
+    def _join(self, mec: rpc.MecStub, vehicle_id: int, address: str, window_s: float, give_up: str) -> pb.JoinReply:
+        """Join the run, retrying for ``window_s`` while the server is away, busy or still holds our old session;
+        then raise CvflError: the server ``give_up``."""
+        deadline, pause_s = time.monotonic() + window_s, 0.5
         while True:
             remaining_s = deadline - time.monotonic()
             try:
                 # wait_for_ready waits for a connection; a call cut by a dying server fails anyway: retry it
                 reply = mec.Join(pb.JoinRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=vehicle_id,
                                                 v2v_address=address), wait_for_ready=True, timeout=max(remaining_s, 0.0))
-                break
+                check_reply(reply.protocol_version, f"server {self.server_address}")
+                return reply
             except grpc.RpcError as exc:
-                gone = exc.code() in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
-                if not gone:
+                if exc.code() not in (*TRANSIENT, grpc.StatusCode.ALREADY_EXISTS):
                     raise
                 if time.monotonic() + pause_s >= deadline:
-                    raise CvflError(f"server {self.server_address} did not come back within network.reconnect_s = "
-                                    f"{reconnect_s:g} s") from None
+                    raise CvflError(f"server {self.server_address} {give_up} ({exc.code().name})") from None
                 time.sleep(pause_s)
                 pause_s = min(2 * pause_s, 5.0)
-        if reply.config_toml != config_toml:  # the run's identity: its whole resolved configuration
-            raise CvflError(f"server {self.server_address} now runs another run (its configuration differs); "
-                            f"start this vehicle again to join it")
-        log.warning("vehicle %d rejoined the run", vehicle_id)
 
 
 class VehicleSession:
     """A joined vehicle: its agent, its head service and the instructions it follows."""
 
     def __init__(self, vehicle_id: int, config: Config, mec: rpc.MecStub, head: HeadService,
-                 num_parameters: int) -> None:
+                 num_parameters: int, tls: Tls | None = None) -> None:
         self.vehicle_id = vehicle_id
+        self.tls = tls
         self.mec = mec
         self.head = head
         self.num_parameters = num_parameters
@@ -127,37 +164,52 @@ class VehicleSession:
         torch.optim.SGD(self.model.parameters(), lr=0.1)
 
     def follow(self) -> bool:
-        """Follow the server's instruction stream; return True at SHUTDOWN or its end, False if the server went away."""
+        """Follow the server's instruction stream; return True at SHUTDOWN, False when the session was lost."""
         stream = self.mec.Subscribe(pb.SubscribeRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id))
         try:
             for instruction in stream:
-                if instruction.kind == pb.Instruction.EVALUATE:
-                    self._evaluate(instruction)
-                elif instruction.kind == pb.Instruction.TRAIN:
-                    self._train(instruction)
-                elif instruction.kind == pb.Instruction.SHUTDOWN:
+                check_reply(instruction.protocol_version, "the server")
+                if instruction.kind == pb.Instruction.SHUTDOWN:
                     log.info("vehicle %d: shutdown", self.vehicle_id)
-                    break
+                    return True
+                try:
+                    if instruction.kind == pb.Instruction.EVALUATE:
+                        self._evaluate(instruction)
+                    elif instruction.kind == pb.Instruction.TRAIN:
+                        self._train(instruction)
+                except grpc.RpcError as exc:  # this round's part failed; the stream says whether the server is gone
+                    log.warning("vehicle %d: round %d skipped: %s %s", self.vehicle_id, instruction.round,
+                                exc.code().name, exc.details())
         except grpc.RpcError as exc:
-            if exc.code() != grpc.StatusCode.UNAVAILABLE:
+            if exc.code() not in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.ALREADY_EXISTS,
+                                  grpc.StatusCode.FAILED_PRECONDITION):
                 raise
-            return False
-        return True
+        return False  # the stream ended without SHUTDOWN: the server went away or ended this session
 
     def _fetch(self, round_index: int, version: int) -> np.ndarray:
-        chunks = self.mec.FetchModel(pb.FetchModelRequest(protocol_version=PROTOCOL_VERSION, round=round_index,
-                                                          model_version=version), timeout=self.grace_s)
-        return read_tensor(chunks, self.num_parameters)
+        """Return model ``version`` of the round, retrying transient refusals within the round's grace."""
+        request = pb.FetchModelRequest(protocol_version=PROTOCOL_VERSION, round=round_index, model_version=version)
+        deadline = time.monotonic() + self.grace_s
+        while True:
+            try:
+                chunks = self.mec.FetchModel(request, timeout=max(deadline - time.monotonic(), 0.1))
+                return read_tensor(chunks, self.num_parameters)
+            except grpc.RpcError as exc:
+                if exc.code() not in TRANSIENT or time.monotonic() + 0.5 >= deadline:
+                    raise
+                log.warning("vehicle %d: fetching model %d: %s; retrying", self.vehicle_id, version, exc.code().name)
+                time.sleep(0.5)
 
     def _evaluate(self, instruction: pb.Instruction) -> None:
         versions = [self._fetch(instruction.round, v) for v in range(instruction.num_versions)]
         self.head.begin(instruction.round, None)
         preferences = self.agent.evaluate(self.model, versions)
-        self._call(self.mec.ReportFeedback, pb.Feedback(
+        feedback = pb.Feedback(
             protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id, round=instruction.round,
             num_samples=self.agent.num_samples, label_histogram=[int(c) for c in self.agent.label_histogram],
             batch_seconds=self.agent.data.batch_seconds, preferences=[float(p) for p in preferences],
-        ))
+        )
+        self._call(self.mec.ReportFeedback, lambda: feedback)
 
     def _wait_emulated(self, start: float, emulated_s: float) -> None:
         """With network.time_scale > 0, sleep until the scaled emulated time ``emulated_s`` of the round."""
@@ -174,8 +226,10 @@ class VehicleSession:
                                  model_version=plan.model_version, num_samples=update.num_samples, train_loss=loss)
         if plan.role == "member":
             self._wait_emulated(start, plan.arrival_s)
-            with grpc.insecure_channel(plan.head_address, options=channel_options(4 * 1024 * 1024)) as channel:
-                self._call(rpc.V2VStub(channel).Submit, update_chunks(header, update.delta))
+            # With TLS the head must prove it is the vehicle the MEC planned, whatever address it has.
+            with open_channel(plan.head_address, self.tls, channel_options(MAX_BYTES),
+                              host_name=vehicle_host_name(plan.head_id)) as channel:
+                self._call(rpc.V2VStub(channel).Submit, lambda: update_chunks(header, update.delta))
             return
         if plan.role == "head":
             collect_wait_s = max(0.0, start + self.time_scale * plan.collect_deadline_s - time.monotonic())
@@ -189,12 +243,23 @@ class VehicleSession:
         else:
             header.contributors.append(self.vehicle_id)
         self._wait_emulated(start, plan.arrival_s)
-        self._call(self.mec.Upload, update_chunks(header, update.delta))
+        self._call(self.mec.Upload, lambda: update_chunks(header, update.delta))
 
-    def _call(self, method, request) -> None:
-        """Send, and log (not raise) a refusal: a late update is the channel's verdict, not a crash."""
-        try:
-            method(request, timeout=self.grace_s)
-        except grpc.RpcError as exc:
-            log.warning("vehicle %d: %s refused: %s %s", self.vehicle_id, getattr(method, "_method", "call"),
-                        exc.code().name, exc.details())
+    def _call(self, method, make_request: Callable) -> None:
+        """Send ``make_request()``, and log (not raise) a refusal: a late update is the channel's verdict, not a crash.
+
+        A receiver too busy to take the call (RESOURCE_EXHAUSTED) is asked again within the grace.
+        """
+        deadline = time.monotonic() + self.grace_s
+        while True:
+            try:
+                reply = method(make_request(), timeout=max(deadline - time.monotonic(), 0.1))
+                break
+            except grpc.RpcError as exc:
+                if exc.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and time.monotonic() + 0.2 < deadline:
+                    time.sleep(0.2)
+                    continue
+                log.warning("vehicle %d: %s refused: %s %s", self.vehicle_id, getattr(method, "_method", "call"),
+                            exc.code().name, exc.details())
+                return
+        check_reply(reply.protocol_version, "the receiver")

@@ -3,7 +3,9 @@
 Every vehicle serves it; it accepts updates only in rounds where the vehicle is a
 cluster-head, only from the members the MEC matched to it, and only if the
 member's emulated arrival (from the head's plan, computed by the server) meets
-the member's deadline: the receiver decides, not the sender.
+the member's deadline: the receiver decides, not the sender. With TLS a sender is
+the vehicle its certificate names; a vehicle that is not a member of this head's
+current cluster learns nothing from the refusal (no round, no member list).
 """
 
 from __future__ import annotations
@@ -14,7 +16,8 @@ import threading
 import grpc
 
 from cvfl.common.aggregation import Update
-from cvfl.common.wire import Rejected, check_protocol, client_stream, read_update, reported_losses
+from cvfl.common.guard import Caller, Gate, authorize
+from cvfl.common.wire import PROTOCOL_VERSION, Open, Rejected, check_protocol, client_stream, read_update, reported_losses
 from cvfl.rounds.timeline import on_time
 from cvfl.v1 import cvfl_pb2 as pb
 
@@ -24,7 +27,8 @@ log = logging.getLogger("cvfl.v2v")
 class HeadService:
     """Collects the members' updates of the current round for this vehicle's cluster."""
 
-    def __init__(self, vehicle_id: int, num_parameters: int, max_message_bytes: int, plan_wait_s: float) -> None:
+    def __init__(self, vehicle_id: int, num_parameters: int, max_message_bytes: int, plan_wait_s: float,
+                 gate: Gate | None = None) -> None:
         self.vehicle_id = vehicle_id
         self.num_parameters = num_parameters
         self.max_bytes = max_message_bytes
@@ -37,9 +41,10 @@ class HeadService:
         self.losses: dict[int, float] = {}  # every member whose update arrived, accepted or too late
         self.resolved: set[int] = set()
         self.open = False
+        self.gate = gate or Open
 
     def handlers(self) -> list[grpc.GenericRpcHandler]:
-        return [grpc.method_handlers_generic_handler("cvfl.v1.V2V", {"Submit": client_stream(self._submit, pb.Ack)})]
+        return [grpc.method_handlers_generic_handler("cvfl.v1.V2V", {"Submit": client_stream(self._submit, pb.Ack, self.gate, "Submit")})]
 
     def begin(self, round_index: int, plan: pb.Plan | None) -> None:
         """Start a round: as a head with ``plan``'s members, or (None) as no head."""
@@ -59,10 +64,12 @@ class HeadService:
             self.open = False  # later submissions are refused: the aggregate is being made
             return dict(self.accepted), dict(self.losses)
 
-    def _submit(self, raw_iterator, context) -> pb.Ack:
-        header, read_tensor = read_update(raw_iterator, self.num_parameters, self.max_bytes)
+    def _submit(self, raw_iterator, context, caller: Caller | None) -> pb.Ack:
+        header, read_tensor = read_update(raw_iterator, self.num_parameters, self.max_bytes, context)
         sender = header.vehicle_id
         check_protocol(header.protocol_version, f"vehicle {sender}")
+        if caller is not None:
+            authorize(caller, sender)
         loss = reported_losses(header)[sender]
         with self._cond:
             # The member may be faster than this head's instruction stream: wait briefly for the plan.
@@ -79,20 +86,18 @@ class HeadService:
                                f"deadline missed: vehicle {sender}'s update reaches head {self.vehicle_id} at emulated "
                                f"{slot.arrival_s:.3f} s, after its deadline {slot.deadline_s:.3f} s (link lifetime / δ)")
             self.accepted[sender] = Update(delta, int(header.num_samples), self.model_version)
-        return pb.Ack(detail=f"accepted by head {self.vehicle_id}")
+        return pb.Ack(detail=f"accepted by head {self.vehicle_id}", protocol_version=PROTOCOL_VERSION)
 
     def _check(self, header: pb.UpdateHeader) -> pb.MemberSlot:
         sender = header.vehicle_id
-        if header.round < self.round:
-            raise Rejected(grpc.StatusCode.FAILED_PRECONDITION, f"stale round {header.round}: head {self.vehicle_id} is in round {self.round}")
-        if header.round > self.round or not (self.open or sender in self.resolved):
-            state = "is not a cluster-head" if not self.slots else "has closed its cluster"
-            raise Rejected(grpc.StatusCode.FAILED_PRECONDITION, f"vehicle {self.vehicle_id} {state} in round {header.round}")
         slot = self.slots.get(sender)
-        if slot is None:
+        if header.round != self.round or slot is None:  # not this round's member: a stranger to this cluster
+            log.info("refused vehicle %d's update for round %d: head %d is in round %d with members %s",
+                     sender, header.round, self.vehicle_id, self.round, sorted(self.slots))
             raise Rejected(grpc.StatusCode.PERMISSION_DENIED,
-                           f"vehicle {sender} is not in the cluster of head {self.vehicle_id} in round {header.round}; "
-                           f"its members are {sorted(self.slots)}")
+                           f"vehicle {self.vehicle_id} does not collect an update from vehicle {sender} now")
+        if not (self.open or sender in self.resolved):
+            raise Rejected(grpc.StatusCode.FAILED_PRECONDITION, f"head {self.vehicle_id} has closed its cluster")
         if sender in self.resolved:
             raise Rejected(grpc.StatusCode.ALREADY_EXISTS, f"vehicle {sender} already submitted in round {header.round}")
         if header.model_version != self.model_version:
