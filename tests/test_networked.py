@@ -13,7 +13,7 @@ from cvfl.common.config import load_config
 from cvfl.common.datasets import DEBIAN_FASHION_MNIST_DIR
 from cvfl.launch import launch
 from cvfl.simulation import run_simulation
-from tests.conftest import CvflServer, assert_same_metrics
+from tests.conftest import CvflServer, assert_same_metrics, blobs_config
 
 pytestmark = pytest.mark.skipif(not DEBIAN_FASHION_MNIST_DIR.is_dir(), reason="needs dataset-fashion-mnist")
 pytestmark = [pytestmark, pytest.mark.slow]  # 11-process runs, kills and restarts: left out of `make test-fast`
@@ -166,3 +166,23 @@ def test_time_scale_makes_rounds_last_their_emulated_duration(tmp_path):
         assert net["wall_seconds"] >= 0.9 * 0.5 * net["emulated_seconds"]
         assert (net["cluster_heads"], net["members"], net["n_lost"]) == (sim["cluster_heads"], sim["members"], sim["n_lost"])
     assert all(m["wall_seconds"] < 0.5 * m["emulated_seconds"] for m in simulated)
+
+
+def test_step_5_is_retried_when_raw_uploaders_are_killed(tmp_path):
+    """Round 2 is Step 5; two of its three raw uploaders die before uploading: Step 5 runs again in round 3."""
+    config = blobs_config("clustering.round=2", "clustering.fraction=0.5", "network.grace_s=10",
+                          vehicles=6, rounds=4, seed=1, shift=True)
+    with CvflServer(config, tmp_path) as run:
+        vehicles = {k: run.start_vehicle(vehicle_id=k) for k in range(config.run.vehicles)}
+        while (plan := run.next("plan"))["round"] < 2:
+            pass
+        raw = [v for v, role, _ in plan["vehicles"] if role == "raw"]
+        assert len(raw) == 3
+        for victim in raw[:2]:
+            os.kill(vehicles[victim].pid, signal.SIGKILL)
+        run.next("done")
+        assert run.process.wait(timeout=60) == 0
+        metrics = run.metrics()
+    assert [m["round"] for m in metrics if m["clustering_round"]] == [2, 3]
+    assert metrics[1]["n_participants"] == 1 and metrics[1]["n_model_versions"] == 1  # one update: nothing to compare
+    assert metrics[-1]["n_model_versions"] == 2
