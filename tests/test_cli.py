@@ -44,11 +44,17 @@ def test_networked_programs_have_complete_help(module):
     [
         ("cvfl.vehicle.cli", [], "Missing option '--server'"),
         ("cvfl.server.cli", ["--set", "radio.nope=1"], "unknown key 'radio.nope'"),
-        ("cvfl.server.cli", ["--listen", "256.1.1.1:99999"], "cannot listen on 256.1.1.1:99999"),
+        ("cvfl.server.cli", ["--listen", "256.1.1.1:99999", "--insecure"], "cannot listen on 256.1.1.1:99999"),
+        ("cvfl.server.cli", ["--insecure", "--tls-dir", "pki"], "--insecure excludes --tls-dir"),
+        ("cvfl.server.cli", ["--tls-ca", "ca.crt"], "--tls-ca, --tls-cert and --tls-key go together"),
+        ("cvfl.server.cli", ["--tls-dir", "/nonexistent/pki"], "/nonexistent/pki"),
+        ("cvfl.vehicle.cli", ["--server", "127.0.0.1:1", "--vehicle-id", "0", "--tls-dir", "/nonexistent/pki"],
+         "/nonexistent/pki"),
     ],
 )
-def test_networked_programs_bad_input_is_one_line(module, args, message):
-    assert message in one_line_error(run_cli(*args, module=module))
+def test_networked_programs_bad_input_is_one_line(module, args, message, tmp_path):
+    out = ["--out", str(tmp_path / "out")] if module == "cvfl.server.cli" else []  # not the working directory's runs/
+    assert message in one_line_error(run_cli(*args, *out, module=module))
 
 
 def test_version_prints_the_package_version():

@@ -231,12 +231,12 @@ def test_a_second_server_on_the_same_out_is_refused_before_it_listens(tmp_path, 
     config = blobs_config(vehicles=3, rounds=2, seed=1)
     with CvflServer(config, tmp_path) as first:  # listening, waiting for its vehicles: it holds --out
         second = run_cli("--listen", "127.0.0.1:0", "--config", str(tmp_path / "config.toml"), "--out", str(first.out),
-                         "--force", module="cvfl.server.cli")
+                         "--force", "--insecure", module="cvfl.server.cli")
         assert f"in use by another cvfl run (pid {first.process.pid})" in one_line_error(second)
         assert "listening" not in second.stdout
     read_only = tmpfs("ro", "ro,size=64k")
     third = run_cli("--listen", "127.0.0.1:0", "--config", str(tmp_path / "config.toml"), "--out", str(read_only),
-                    module="cvfl.server.cli")
+                    "--insecure", module="cvfl.server.cli")
     assert "cannot write to the output directory" in one_line_error(third) and "listening" not in third.stdout
 
 
