@@ -81,6 +81,7 @@ class RemoteFleet:
         self.round = 0
         self.phase = "idle"  # "feedback" | "train"
         self.versions: list[np.ndarray] = []
+        self._chunks: dict[int, list[pb.TensorChunk]] = {}  # the versions as FetchModel streams them
         self.feedbacks: dict[int, Feedback] = {}
         self.samples: dict[int, int] = {}  # from Step 1, used to check head sample totals
         self.plans: dict[int, VehiclePlan] = {}
@@ -181,8 +182,10 @@ class RemoteFleet:
             if not 0 <= request.model_version < len(self.versions):
                 raise Rejected(grpc.StatusCode.NOT_FOUND,
                                f"model version {request.model_version} does not exist (round {self.round} has {len(self.versions)})")
-            params = self.versions[request.model_version]
-        yield from tensor_chunks(params)
+            chunks = self._chunks.get(request.model_version)
+            if chunks is None:  # serialized once per round and version, however many vehicles fetch it
+                chunks = self._chunks[request.model_version] = list(tensor_chunks(self.versions[request.model_version]))
+        yield from chunks
 
     def _check_round(self, round_index: int) -> None:
         if round_index < self.round:
@@ -293,7 +296,7 @@ class RemoteFleet:
     def feedback(self, round_index: int, versions: Sequence[np.ndarray]) -> list[Feedback]:
         with self._cond:
             self.round, self.phase = round_index, "feedback"
-            self.versions = [np.asarray(v, dtype=np.float32) for v in versions]
+            self._set_versions(versions)
             self.feedbacks = {}
             targets = self._connected()
             for k in targets:
@@ -304,11 +307,16 @@ class RemoteFleet:
             self.phase = "idle"
             return [self.feedbacks[k] for k in sorted(self.feedbacks)]
 
+    def _set_versions(self, versions: Sequence[np.ndarray]) -> None:
+        new = [np.asarray(v, dtype=np.float32) for v in versions]
+        if len(new) != len(self.versions) or any(not np.array_equal(a, b) for a, b in zip(new, self.versions)):
+            self.versions, self._chunks = new, {}
+
     def open_round(self, plan: RoundPlan, versions: Sequence[np.ndarray]) -> None:
         """Start collecting the uploads of ``plan`` (Steps 4–5)."""
         with self._cond:
             self.round, self.phase = plan.round_index, "train"
-            self.versions = [np.asarray(v, dtype=np.float32) for v in versions]
+            self._set_versions(versions)
             self.plans = plan.by_id()
             self.uploads = {}
 

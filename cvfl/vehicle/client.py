@@ -66,6 +66,7 @@ class VehicleProcess:
         self.tls = tls
         self.allowed = (tuple(allow_tasks), tuple(allow_algorithms))
         self.head_gate: Gate | None = None
+        self._session: VehicleSession | None = None
 
     def run(self) -> None:
         """Serve until the server says SHUTDOWN, or raise CvflError when it is gone for good."""
@@ -97,6 +98,7 @@ class VehicleProcess:
             v2v.start()
             session = VehicleSession(vehicle_id, config, mec, head, num_parameters, self.tls)
             log.info("vehicle %d joined, V2V at %s, %d samples", vehicle_id, address, session.agent.num_samples)
+            self._session = session
             while not session.follow():
                 log.warning("vehicle %d: lost the server %s; rejoining for up to %.0f s", vehicle_id,
                             self.server_address, config.network.reconnect_s)
@@ -107,6 +109,8 @@ class VehicleProcess:
                                     f"start this vehicle again to join it")
                 log.warning("vehicle %d rejoined the run", vehicle_id)
         finally:
+            if self._session is not None:
+                self._session.close()
             v2v.stop(grace=1.0)
             channel.close()
             log.info(memory_line(f"vehicle {self.vehicle_id}"))
@@ -147,6 +151,8 @@ class VehicleSession:
                  num_parameters: int, tls: Tls | None = None) -> None:
         self.vehicle_id = vehicle_id
         self.tls = tls
+        self._models: dict[tuple[int, int], np.ndarray] = {}  # (round, version) → parameters fetched
+        self._heads: dict[tuple[str, int], grpc.Channel] = {}  # (address, head id) → channel to its V2V service
         self.mec = mec
         self.head = head
         self.num_parameters = num_parameters
@@ -187,7 +193,15 @@ class VehicleSession:
         return False  # the stream ended without SHUTDOWN: the server went away or ended this session
 
     def _fetch(self, round_index: int, version: int) -> np.ndarray:
-        """Return model ``version`` of the round, retrying transient refusals within the round's grace."""
+        """Return model ``version`` of the round (fetched once: Step 1 and training use the same), retrying
+        transient refusals within the round's grace."""
+        key = (round_index, version)
+        if key not in self._models:
+            self._models = {k: v for k, v in self._models.items() if k[0] == round_index}  # this round's only
+            self._models[key] = self._fetch_now(round_index, version)
+        return self._models[key]
+
+    def _fetch_now(self, round_index: int, version: int) -> np.ndarray:
         request = pb.FetchModelRequest(protocol_version=PROTOCOL_VERSION, round=round_index, model_version=version)
         deadline = time.monotonic() + self.grace_s
         while True:
@@ -226,10 +240,8 @@ class VehicleSession:
                                  model_version=plan.model_version, num_samples=update.num_samples, train_loss=loss)
         if plan.role == "member":
             self._wait_emulated(start, plan.arrival_s)
-            # With TLS the head must prove it is the vehicle the MEC planned, whatever address it has.
-            with open_channel(plan.head_address, self.tls, channel_options(MAX_BYTES),
-                              host_name=vehicle_host_name(plan.head_id)) as channel:
-                self._call(rpc.V2VStub(channel).Submit, lambda: update_chunks(header, update.delta))
+            self._call(self._head_stub(plan.head_address, plan.head_id).Submit,
+                       lambda: update_chunks(header, update.delta))
             return
         if plan.role == "head":
             collect_wait_s = max(0.0, start + self.time_scale * plan.collect_deadline_s - time.monotonic())
@@ -244,6 +256,23 @@ class VehicleSession:
             header.contributors.append(self.vehicle_id)
         self._wait_emulated(start, plan.arrival_s)
         self._call(self.mec.Upload, lambda: update_chunks(header, update.delta))
+
+    def _head_stub(self, address: str, head_id: int) -> rpc.V2VStub:
+        """Return a stub of head ``head_id``'s V2V service at ``address``; its channel is kept for later rounds.
+
+        With TLS the head must prove it is the vehicle the MEC planned, whatever address it has.
+        """
+        key = (address, head_id)
+        if key not in self._heads:
+            self._heads[key] = open_channel(address, self.tls, channel_options(MAX_BYTES),
+                                            host_name=vehicle_host_name(head_id))
+        return rpc.V2VStub(self._heads[key])
+
+    def close(self) -> None:
+        """Close the channels to heads."""
+        for channel in self._heads.values():
+            channel.close()
+        self._heads.clear()
 
     def _call(self, method, make_request: Callable) -> None:
         """Send ``make_request()``, and log (not raise) a refusal: a late update is the channel's verdict, not a crash.
