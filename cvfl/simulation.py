@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from cvfl.common.attacks import attack_of
 from cvfl.common.config import Config
 from cvfl.rounds.algorithm import Algorithm
 from cvfl.rounds.messages import Feedback, RoundOutcome, RoundPlan, Upload
@@ -39,7 +40,7 @@ class LocalFleet:
                 vehicle_id=a.vehicle_id,
                 num_samples=a.num_samples,
                 label_histogram=a.label_histogram,
-                batch_seconds=a.data.batch_seconds,
+                batch_seconds=a.batch_seconds,
                 preferences=a.evaluate(self.model, versions),
             )
             for a in self.agents
@@ -59,8 +60,10 @@ class LocalFleet:
                 uploads[p.vehicle_id] = Upload(p.vehicle_id, update, (p.vehicle_id,), {p.vehicle_id: loss})
             elif p.role == "head":
                 # The head's V2V service: a member's update counts only if it arrives in time.
-                accepted = [m for m in p.members if member_on_time(by_id[m])]
-                aggregate = self.algorithm.aggregate_head([update] + [trained[m][0] for m in accepted])
+                on_time = {m: trained[m][0] for m in p.members if member_on_time(by_id[m])}
+                members = self.agents[p.vehicle_id].as_head(on_time, plan.round_index)
+                accepted = [m for m in p.members if m in members]
+                aggregate = self.algorithm.aggregate_head([update] + [members[m] for m in accepted])
                 losses = {p.vehicle_id: loss} | {m: trained[m][1] for m in p.members}
                 uploads[p.vehicle_id] = Upload(p.vehicle_id, aggregate, (p.vehicle_id, *accepted), losses)
         return settle(plan, uploads)
@@ -68,7 +71,8 @@ class LocalFleet:
 
 def local_fleet(config: Config, setup: RunSetup) -> LocalFleet:
     """Return the in-process fleet of ``setup``'s population."""
-    agents = [VehicleAgent(v, setup.task, config.training, config.run.seed) for v in setup.population.vehicles]
+    agents = [VehicleAgent(v, setup.task, config.training, config.run.seed, attack_of(config, v.vehicle_id))
+              for v in setup.population.vehicles]
     return LocalFleet(agents, setup.model, setup.algorithm)
 
 

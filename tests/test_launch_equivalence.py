@@ -37,3 +37,13 @@ def test_a_plug_in_algorithm_plans_the_same_over_the_network(tmp_path):
     networked = _launched(config, tmp_path)
     assert {m["algorithm"] for m in networked} == {"random-heads"}
     assert_same_metrics(networked, simulated)
+
+
+@pytest.mark.parametrize("kind", ["sign-flip", "free-rider", "sample-inflation"])
+def test_an_attacked_run_is_the_same_over_the_network(tmp_path, kind):
+    """Malicious vehicles (and heads) drawn by the seed attack the same way in vehicle processes as in-process."""
+    config = blobs_config("attack.fraction=0.3", f"attack.kind={kind}", "attack.scale=3", vehicles=10, rounds=3, seed=6)
+    simulated, _ = run_simulation(config)
+    networked = _launched(config, tmp_path)
+    assert sum(m["n_attackers_participating"] for m in simulated) > 0
+    assert_same_metrics(networked, simulated)

@@ -12,3 +12,5 @@ ALGORITHMS = ("cvfl", "vanilla")  # built in; any other run.algorithm is an impo
 LINKAGES = ("average", "complete", "single", "weighted")
 CLUSTERING_MODES = ("auto", "on", "off")
 SIZE_NORMALISATION = ("max", "sum")
+ATTACKS = ("scale", "sign-flip", "gaussian", "label-flip", "sample-inflation", "free-rider")
+AGGREGATION_RULES = ("fedavg", "median", "trimmed-mean", "krum", "norm-clip", "flame")

@@ -24,7 +24,9 @@ import tomli_w
 from cvfl.common.errors import ConfigError
 
 from cvfl.common.choices import (
+    AGGREGATION_RULES,
     ALGORITHMS,
+    ATTACKS,
     CLUSTERING_MODES,
     DATASETS,
     LINKAGES,
@@ -156,6 +158,30 @@ class NetworkConfig:
 
 
 @dataclass
+class AttackConfig:
+    """Emulated poisoning (none by default): which vehicles are malicious, chosen by run.seed, and what they do."""
+
+    fraction: float = 0.0  # share of the vehicles that are malicious
+    kind: str = "scale"  # scale | sign-flip | gaussian | label-flip | sample-inflation | free-rider
+    # scale: Δ×s; sign-flip: Δ×(−s); gaussian: noise of std s × rms(Δ); sample-inflation: claims ×s
+    scale: float = 10.0
+    start_round: int = 1  # the first round they attack in (label-flip: from the start)
+    heads: bool = True  # elected head, a malicious vehicle also poisons its cluster (free-rider: drops its members)
+
+
+@dataclass
+class AggregationConfig:
+    """The aggregation rule of each tier and its parameters (cvfl.common.robust)."""
+
+    mec: str = "fedavg"  # fedavg | median | trimmed-mean | krum | norm-clip | flame
+    head: str = "fedavg"
+    trim_ratio: float = 0.2  # trimmed-mean: the share cut at each end, per coordinate
+    tolerated: int = 1  # krum: attackers tolerated, f
+    clip_multiple: float = 1.0  # norm-clip, flame: the norm bound as a multiple of the median norm
+    noise: float = 0.0  # flame: noise std as a multiple of the norm bound
+
+
+@dataclass
 class Config:
     """The whole run configuration."""
 
@@ -168,6 +194,8 @@ class Config:
     data: DataConfig = field(default_factory=DataConfig)
     diversity: DiversityConfig = field(default_factory=DiversityConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
+    attack: AttackConfig = field(default_factory=AttackConfig)
+    aggregation: AggregationConfig = field(default_factory=AggregationConfig)
 
     @property
     def clustering_active(self) -> bool:
@@ -189,6 +217,9 @@ _CHOICES = {
     ("clustering", "enabled"): CLUSTERING_MODES,
     ("clustering", "linkage"): LINKAGES,
     ("diversity", "size_normalisation"): SIZE_NORMALISATION,
+    ("attack", "kind"): ATTACKS,
+    ("aggregation", "mec"): AGGREGATION_RULES,
+    ("aggregation", "head"): AGGREGATION_RULES,
 }
 
 # (section, key) -> (lower bound, inclusive?) for numbers that must be positive or non-negative
@@ -235,6 +266,13 @@ _MINIMUM = {
     ("network", "time_scale"): (0, True),
     ("network", "reconnect_s"): (0, True),
     ("network", "quorum"): (0, False),
+    ("attack", "fraction"): (0, True),
+    ("attack", "scale"): (0, True),
+    ("attack", "start_round"): (1, True),
+    ("aggregation", "trim_ratio"): (0, True),
+    ("aggregation", "tolerated"): (0, True),
+    ("aggregation", "clip_multiple"): (0, False),
+    ("aggregation", "noise"): (0, True),
 }
 
 
@@ -314,9 +352,12 @@ def validate(config: Config) -> Config:
     if algorithm not in ALGORITHMS and not _is_import_path(algorithm):
         raise ConfigError(f"run.algorithm = {algorithm!r} is not one of: {', '.join(ALGORITHMS)}, "
                           f"nor a plug-in 'module:factory' or 'path/to/file.py:factory'")
-    for name, value in (("clustering.fraction", config.clustering.fraction), ("network.quorum", config.network.quorum)):
+    for name, value in (("clustering.fraction", config.clustering.fraction), ("network.quorum", config.network.quorum),
+                        ("attack.fraction", config.attack.fraction)):
         if value > 1:
             raise ConfigError(f"{name} = {value} must be ≤ 1")
+    if config.aggregation.trim_ratio >= 0.5:
+        raise ConfigError(f"aggregation.trim_ratio = {config.aggregation.trim_ratio} must be < 0.5 (it is cut at each end)")
     if config.data.min_shards > config.data.max_shards:
         raise ConfigError(
             f"data.min_shards = {config.data.min_shards} exceeds data.max_shards = {config.data.max_shards}"

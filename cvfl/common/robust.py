@@ -32,9 +32,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.distance import pdist, squareform
 
+from cvfl.common.choices import AGGREGATION_RULES
 from cvfl.common.aggregation import Update, fedavg
 
-RULES = ("fedavg", "median", "trimmed-mean", "krum", "norm-clip", "flame")
+RULES = AGGREGATION_RULES
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ from typing import Protocol
 
 import numpy as np
 
+from cvfl.common.attacks import malicious_ids
 from cvfl.common.channel import training_time_s
 from cvfl.common.config import Config
 from cvfl.common.seeding import rng
@@ -77,6 +78,7 @@ class RoundEngine:
         self.config = config
         self.world = world
         self.fleet = fleet
+        self._attackers = malicious_ids(config.run.vehicles, config.attack.fraction, config.run.seed)
         self.algorithm = algorithm
         self.model_bits = int(model_bits)
         self.test_accuracy = test_accuracy
@@ -186,6 +188,8 @@ class RoundEngine:
             "n_members": len(plan.by_role("member")),
             "n_participants": sum(len(r.contributors) for r in outcome.received),
             "n_lost": len(outcome.lost),
+            # the emulated ground truth (attack.fraction): malicious vehicles whose training reached the MEC
+            "n_attackers_participating": len(self._attackers & {c for r in outcome.received for c in r.contributors}),
             "rb_used": plan.resource_blocks_used,
             "matching_objective": info.matching_objective,
             "test_accuracy": float(self.test_accuracy(self.state.versions, preferred)),

@@ -2,6 +2,8 @@
 
 The same agent runs inside ``cvfl simulate`` (called directly) and inside a
 ``cvfl-vehicle`` process (called by its gRPC client); it knows nothing of either.
+A malicious agent (an :class:`~cvfl.common.attacks.Attack`) attacks through what it
+reports and sends, the same way in both.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import torch
 from torch import nn
 
 from cvfl.common.aggregation import Update
+from cvfl.common.attacks import Attack
 from cvfl.common.config import TrainingConfig
 from cvfl.common.diversity import gini_simpson
 from cvfl.common.models import get_flat, set_flat
@@ -24,16 +27,20 @@ from cvfl.common.task import Task
 class VehicleAgent:
     """A vehicle's local data and the two things it does with it: train and evaluate."""
 
-    def __init__(self, data: VehicleData, task: Task, training: TrainingConfig, seed: int) -> None:
+    def __init__(self, data: VehicleData, task: Task, training: TrainingConfig, seed: int,
+                 attack: Attack | None = None) -> None:
         self.data = data
         self.task = task
         self.training = training
         self.seed = seed
+        self.attack = attack
         self._train_x = task.features("train", data.train_indices)
-        self._train_y = torch.from_numpy(np.asarray(data.train_labels, dtype=np.int64))
+        labels = np.asarray(data.train_labels, dtype=np.int64)
+        self._train_y = torch.from_numpy(attack.labels(labels, task.num_classes) if attack else labels)
         self._eval_x = task.features("train", data.eval_indices)  # held-out training images, never scored
         self._eval_y = torch.from_numpy(np.asarray(data.eval_labels, dtype=np.int64))
-        self.label_histogram = np.bincount(data.train_labels, minlength=task.num_classes)
+        self._claim = attack.claim_factor if attack else 1  # sample-inflation claims more than it holds
+        self.label_histogram = np.bincount(data.train_labels, minlength=task.num_classes) * self._claim
 
     @property
     def vehicle_id(self) -> int:
@@ -41,7 +48,13 @@ class VehicleAgent:
 
     @property
     def num_samples(self) -> int:
-        return self.data.num_samples
+        """The sample count it reports (Step 1) and weights its updates by."""
+        return self.data.num_samples * self._claim
+
+    @property
+    def batch_seconds(self) -> float:
+        """The compute time per batch it reports (Step 1)."""
+        return self.attack.batch_seconds(self.data.batch_seconds) if self.attack else self.data.batch_seconds
 
     @property
     def gini_simpson(self) -> float:
@@ -61,8 +74,19 @@ class VehicleAgent:
             momentum=t.momentum,
             generator=torch_generator(self.seed, "train", round_index, self.vehicle_id),
         )
-        delta = get_flat(model) - params
-        return Update(delta.astype(np.float32), self.num_samples, model_version), float(loss)
+        delta = (get_flat(model) - params).astype(np.float32)
+        if self.attack is not None:
+            delta = self.attack.poison(delta, round_index, self.vehicle_id)
+        return Update(delta, self.num_samples, model_version), float(loss)
+
+    def as_head(self, members: dict[int, Update], round_index: int) -> dict[int, Update]:
+        """Return the members' updates this vehicle aggregates as cluster-head (an honest head: all, as sent)."""
+        a = self.attack
+        if a is None or not a.heads or not a.active(round_index):
+            return members
+        if a.drops_members():
+            return {}
+        return {m: Update(a.poison(u.delta, round_index, m), u.num_samples, u.model_version) for m, u in members.items()}
 
     def evaluate(self, model: nn.Module, versions: Sequence[np.ndarray]) -> np.ndarray:
         """Return the accuracy of every model version on this vehicle's local data (its preferences)."""

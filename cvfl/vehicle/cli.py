@@ -16,6 +16,7 @@ import grpc
 import typer
 
 from cvfl.common import cli_options as opt
+from cvfl.common.choices import ATTACKS
 from cvfl.common.errors import CvflError
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False,
@@ -41,6 +42,9 @@ def run(
         None, help="A plug-in run.task ('module:callable') this vehicle may run when the server names it (repeatable)."),
     allow_algorithm: Optional[list[str]] = typer.Option(
         None, help="A plug-in run.algorithm this vehicle may run as cluster-head (repeatable)."),
+    attack: Optional[str] = typer.Option(
+        None, help=f"Make this vehicle malicious whatever the config says: {' | '.join(ATTACKS)} (demos, tests)."),
+    attack_scale: Optional[float] = typer.Option(None, help="The attack's s (default: the config's attack.scale)."),
     log_level: str = typer.Option("WARNING", help="Python logging level."),
 ) -> None:
     """Join the server, then follow its instructions until it shuts the run down.
@@ -69,8 +73,13 @@ def run(
         if number not in (-1, tls.vehicle_id):
             raise CvflError(f"--vehicle-id {number} but the certificate is vehicle {tls.vehicle_id}'s")
         number = tls.vehicle_id
+    if attack is not None and attack not in ATTACKS:
+        raise CvflError(f"--attack {attack!r} is not one of: {', '.join(ATTACKS)}")
+    if attack_scale is not None and (attack is None or attack_scale < 0):
+        raise CvflError("--attack-scale needs --attack and a value ≥ 0")
     process = VehicleProcess(server, number, v2v_listen, v2v_advertise, str(data_dir) if data_dir else None, tls=tls,
-                             allow_tasks=allow_task or (), allow_algorithms=allow_algorithm or ())
+                             allow_tasks=allow_task or (), allow_algorithms=allow_algorithm or (),
+                             attack=(attack, attack_scale))
     signal.signal(signal.SIGHUP, lambda *_: process.reload_revocations())
     try:
         process.run()

@@ -17,6 +17,7 @@ import grpc
 import numpy as np
 import torch
 
+from cvfl.common.attacks import attack_of
 from cvfl.common.config import Config, loads_config
 from cvfl.common.errors import CvflError
 from cvfl.common.memory import memory_line
@@ -56,7 +57,8 @@ class VehicleProcess:
 
     def __init__(self, server: str, vehicle_id: int, v2v_listen: str, v2v_advertise: str | None = None,
                  data_dir: str | None = None, join_timeout_s: float = 300.0, tls: Tls | None = None,
-                 allow_tasks: Sequence[str] = (), allow_algorithms: Sequence[str] = ()) -> None:
+                 allow_tasks: Sequence[str] = (), allow_algorithms: Sequence[str] = (),
+                 attack: tuple[str | None, float | None] = (None, None)) -> None:
         self.server_address = server
         self.vehicle_id = vehicle_id
         self.v2v_listen = v2v_listen
@@ -65,6 +67,7 @@ class VehicleProcess:
         self.join_timeout_s = join_timeout_s
         self.tls = tls
         self.allowed = (tuple(allow_tasks), tuple(allow_algorithms))
+        self.attack = attack  # (kind, scale) of --attack: malicious whatever the config says
         self.head_gate: Gate | None = None
         self._session: VehicleSession | None = None
 
@@ -96,7 +99,7 @@ class VehicleProcess:
                                gate=self.head_gate)
             v2v.add_generic_rpc_handlers(head.handlers())
             v2v.start()
-            session = VehicleSession(vehicle_id, config, mec, head, num_parameters, self.tls)
+            session = VehicleSession(vehicle_id, config, mec, head, num_parameters, self.tls, self.attack)
             log.info("vehicle %d joined, V2V at %s, %d samples", vehicle_id, address, session.agent.num_samples)
             self._session = session
             while not session.follow():
@@ -148,7 +151,7 @@ class VehicleSession:
     """A joined vehicle: its agent, its head service and the instructions it follows."""
 
     def __init__(self, vehicle_id: int, config: Config, mec: rpc.MecStub, head: HeadService,
-                 num_parameters: int, tls: Tls | None = None) -> None:
+                 num_parameters: int, tls: Tls | None = None, attack: tuple[str | None, float | None] = (None, None)) -> None:
         self.vehicle_id = vehicle_id
         self.tls = tls
         self._models: dict[tuple[int, int], np.ndarray] = {}  # (round, version) → parameters fetched
@@ -162,7 +165,8 @@ class VehicleSession:
         self.algorithm = load_algorithm(config)  # its head tier is what this vehicle runs as cluster-head
         task = load_task(config)
         data = make_population(config, task).vehicles[vehicle_id]
-        self.agent = VehicleAgent(data, task, config.training, config.run.seed)
+        self.agent = VehicleAgent(data, task, config.training, config.run.seed,
+                                  attack_of(config, vehicle_id, *attack))
         if hasattr(task, "release"):
             task.release()  # the agent holds its own samples; the whole data set need not stay in memory
         self.model = task.build_model()
@@ -221,7 +225,7 @@ class VehicleSession:
         feedback = pb.Feedback(
             protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id, round=instruction.round,
             num_samples=self.agent.num_samples, label_histogram=[int(c) for c in self.agent.label_histogram],
-            batch_seconds=self.agent.data.batch_seconds, preferences=[float(p) for p in preferences],
+            batch_seconds=self.agent.batch_seconds, preferences=[float(p) for p in preferences],
         )
         self._call(self.mec.ReportFeedback, lambda: feedback)
 
@@ -246,6 +250,7 @@ class VehicleSession:
         if plan.role == "head":
             collect_wait_s = max(0.0, start + self.time_scale * plan.collect_deadline_s - time.monotonic())
             accepted, losses = self.head.collect(collect_wait_s + plan.member_wait_s)
+            accepted = self.agent.as_head(accepted, round_index)
             members = sorted(accepted)
             update = self.algorithm.aggregate_head([update] + [accepted[m] for m in members])
             header.num_samples = update.num_samples
