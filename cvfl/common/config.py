@@ -178,7 +178,6 @@ class AggregationConfig:
     trim_ratio: float = 0.2  # trimmed-mean: the share cut at each end, per coordinate
     tolerated: int = 1  # krum: attackers tolerated, f
     clip_multiple: float = 1.0  # norm-clip, flame: the norm bound as a multiple of the median norm
-    noise: float = 0.0  # flame: noise std as a multiple of the norm bound
 
 
 @dataclass
@@ -272,7 +271,6 @@ _MINIMUM = {
     ("aggregation", "trim_ratio"): (0, True),
     ("aggregation", "tolerated"): (0, True),
     ("aggregation", "clip_multiple"): (0, False),
-    ("aggregation", "noise"): (0, True),
 }
 
 

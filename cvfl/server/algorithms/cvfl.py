@@ -18,7 +18,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from cvfl.common.aggregation import Update, apply_updates, fedavg
+from cvfl.common.aggregation import Update, apply_updates
 from cvfl.common.config import Config
 from cvfl.common.diversity import diversity_index
 from cvfl.common.seeding import rng
@@ -26,6 +26,7 @@ from cvfl.rounds.algorithm import AlgorithmState, RoundContext
 from cvfl.rounds.messages import PlanInfo, RoundOutcome, RoundPlan, VehiclePlan
 from cvfl.rounds.timeline import slotted_direct_uploads, transfer_s
 from cvfl.server import clustering, matching, scheduling
+from cvfl.server.algorithms.tiers import head_aggregate, mec_apply
 from cvfl.server.booking import book_uploads
 
 
@@ -195,15 +196,15 @@ class Cvfl:
     # -- aggregation --------------------------------------------------------------
 
     def aggregate_head(self, updates: Sequence[Update]) -> Update:
-        return fedavg(updates)  # eq. 1, first tier: weights = sample counts
+        return head_aggregate(self.config, updates)  # eq. 1 (fedavg), first tier, or the configured robust rule
 
     def aggregate(self, state: CvflState, info: PlanInfo, outcome: RoundOutcome) -> CvflState:
         updates = [r.update for r in outcome.received]
         if not info.clustering_round:
             if not updates:
                 return state
-            merged = apply_updates(dict(enumerate(state.versions)), updates)  # eq. 1, per model version
-            return replace(state, versions=tuple(merged[v] for v in range(len(state.versions))))
+            # eq. 1 (or the configured robust rule), per model version
+            return replace(state, versions=mec_apply(self.config, state.versions, outcome.received))
         state = replace(state, clustering_attempts=state.clustering_attempts + 1)
         if len(updates) < 2:
             if updates:  # a lone raw update still moves the one model

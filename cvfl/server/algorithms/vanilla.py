@@ -13,13 +13,14 @@ from dataclasses import replace
 
 import numpy as np
 
-from cvfl.common.aggregation import Update, apply_updates, fedavg
+from cvfl.common.aggregation import Update
 from cvfl.common.config import Config
 from cvfl.common.seeding import rng
 from cvfl.rounds.algorithm import AlgorithmState, RoundContext
 from cvfl.rounds.messages import PlanInfo, RoundOutcome, RoundPlan, VehiclePlan
 from cvfl.rounds.timeline import transfer_s
 from cvfl.server import scheduling
+from cvfl.server.algorithms.tiers import head_aggregate, mec_apply
 
 
 class Vanilla:
@@ -64,13 +65,12 @@ class Vanilla:
         return plan, PlanInfo(schedule_seconds=schedule_seconds)
 
     def aggregate_head(self, updates: Sequence[Update]) -> Update:
-        return fedavg(updates)  # no heads are planned; kept so every algorithm can serve a cluster
+        return head_aggregate(self.config, updates)  # no heads are planned; kept so every algorithm can serve a cluster
 
     def aggregate(self, state: AlgorithmState, info: PlanInfo, outcome: RoundOutcome) -> AlgorithmState:
-        updates = [r.update for r in outcome.received]
-        if not updates:
+        if not outcome.received:
             return state
-        return replace(state, versions=(apply_updates({0: state.versions[0]}, updates)[0],))
+        return replace(state, versions=mec_apply(self.config, state.versions, outcome.received))
 
     def observe(self, state: AlgorithmState, local_accuracy_mean: float) -> AlgorithmState:
         return state

@@ -1,0 +1,46 @@
+"""The two aggregation tiers as configured: ``aggregation.head`` at cluster-heads, ``aggregation.mec`` at the MEC.
+
+Each is one of :data:`cvfl.common.choices.AGGREGATION_RULES`, applied per model
+version (:func:`cvfl.common.robust.robust_aggregate`). ``fedavg`` at both tiers is
+eq. 1 of the paper, bit for bit the same as :func:`cvfl.common.aggregation.apply_updates`.
+An update that is not finite (a diverged or malicious vehicle's) enters no aggregate,
+as the wire refuses it between processes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from cvfl.common.aggregation import Update
+from cvfl.common.config import Config
+from cvfl.common.robust import RobustParams, robust_aggregate
+from cvfl.rounds.messages import Received
+
+
+def robust_params(config: Config) -> RobustParams:
+    a = config.aggregation
+    return RobustParams(trim_ratio=a.trim_ratio, tolerated=a.tolerated, clip_multiple=a.clip_multiple)
+
+
+def head_aggregate(config: Config, updates: Sequence[Update]) -> Update:
+    """Return a cluster-head's aggregate of its own and its members' updates (first tier)."""
+    finite = [u for u in updates if np.isfinite(u.delta).all()]
+    if not finite:
+        return updates[0]  # its own, as it is: the MEC refuses it
+    return robust_aggregate(config.aggregation.head, finite, robust_params(config)).update
+
+
+def mec_apply(config: Config, versions: Sequence[np.ndarray], received: Sequence[Received]) -> tuple[np.ndarray, ...]:
+    """Return every model version moved by the MEC's rule over its own received updates (second tier)."""
+    result = list(versions)
+    for version in sorted({r.update.model_version for r in received}):
+        if not 0 <= version < len(result):
+            raise ValueError(f"update for unknown model version {version}")
+        updates = [r.update for r in received if r.update.model_version == version and np.isfinite(r.update.delta).all()]
+        if not updates:
+            continue
+        mean = robust_aggregate(config.aggregation.mec, updates, robust_params(config)).update
+        result[version] = (result[version].astype(np.float64) + mean.delta).astype(np.float32)
+    return tuple(result)
