@@ -5,6 +5,7 @@ Real `cvfl simulate` processes on the tiny task of tests/blobs.py.
 
 import json
 import os
+import random
 import signal
 import subprocess
 import time
@@ -182,7 +183,13 @@ def test_a_killed_server_resumes_to_the_uninterrupted_run(tmp_path):
         assert_same_metrics(resumed.metrics(), uninterrupted)
 
 
-@pytest.mark.parametrize("kill_after", [2, 4, 6])
+# Three different kill points drawn from rounds 2..6 of 8, a new draw each day (the date is the seed, so a
+# failing draw can be rerun: KILL_POINTS_SEED=20261215 pytest ...).
+_KILL_SEED = int(os.environ.get("KILL_POINTS_SEED", time.strftime("%Y%m%d")))
+KILL_POINTS = sorted(random.Random(_KILL_SEED).sample(range(2, 7), 3))
+
+
+@pytest.mark.parametrize("kill_after", KILL_POINTS)
 def test_vehicles_ride_out_a_server_restart(tmp_path, kill_after):
     config = blobs_config("world.mobility=continuous", "clustering.round=3", "clustering.fraction=1.0",
                           vehicles=6, rounds=8, seed=13, shift=True)

@@ -17,7 +17,8 @@ def test_fedavg_at_the_mec_is_apply_updates_bit_for_bit():
     versions = (np.ones(16, np.float32), np.zeros(16, np.float32))
     received = [_received(1, 0, 3, 5), _received(2, 1, 4, 7), _received(3, 0, 5, 11)]
     expected = apply_updates(dict(enumerate(versions)), [r.update for r in received])
-    got = mec_apply(blobs_config(), versions, received)
+    got, rejected = mec_apply(blobs_config(), versions, received)
+    assert rejected == ()
     for v in range(2):
         np.testing.assert_array_equal(got[v], expected[v])
 
@@ -26,9 +27,11 @@ def test_a_median_mec_ignores_one_huge_update_of_three():
     versions = (np.zeros(16, np.float32),)
     honest = [_received(1, 0, 0), _received(1, 0, 1)]
     huge = Received(2, Update(np.full(16, 1e6, np.float32), 10, 0), (2,))
-    moved = mec_apply(blobs_config("aggregation.mec=median"), versions, [*honest, huge])[0]
+    (moved,), _ = mec_apply(blobs_config("aggregation.mec=median"), versions, [*honest, huge])
     np.testing.assert_allclose(moved, honest[0].update.delta, rtol=1e-6)
-    assert np.abs(mec_apply(blobs_config(), versions, [*honest, huge])[0]).max() > 1e5  # fedavg does not
+    assert np.abs(mec_apply(blobs_config(), versions, [*honest, huge])[0][0]).max() > 1e5  # fedavg does not
+    _, rejected = mec_apply(blobs_config("aggregation.mec=krum", "aggregation.tolerated=1"), versions, [*honest, huge])
+    assert rejected == (2,)  # krum names the sender it left out
 
 
 def test_the_head_rule_is_the_configured_one():
@@ -41,8 +44,31 @@ def test_an_update_that_is_not_finite_enters_no_aggregate():
     versions = (np.zeros(16, np.float32),)
     good = _received(1, 0, 0)
     bad = Received(1, Update(np.full(16, np.nan, np.float32), 10, 0), (1,))
-    np.testing.assert_array_equal(mec_apply(blobs_config(), versions, [good, bad])[0], good.update.delta)
-    assert mec_apply(blobs_config(), versions, [bad])[0] is versions[0]
+    (moved,), rejected = mec_apply(blobs_config(), versions, [good, bad])
+    np.testing.assert_array_equal(moved, good.update.delta)
+    assert rejected == (1,)
+    assert mec_apply(blobs_config(), versions, [bad]) == ((versions[0],), (1,))
     nan = Update(np.full(4, np.nan, np.float32), 10)
     one = Update(np.ones(4, np.float32), 10)
     np.testing.assert_array_equal(head_aggregate(blobs_config(), [one, nan]).delta, one.delta)
+
+
+def test_detection_is_scored_against_the_emulated_truth():
+    from cvfl.server.runner import detection
+
+    history = [{"uploads": [[0, [0, 1]], [2, [2]], [3, [3]]], "rejected_ids": [0, 3]},  # 0 carries attacker 1
+               {"uploads": [[4, [4]], [5, [5]]], "rejected_ids": []}]
+    assert detection(history, frozenset({1, 5})) == {"detection_precision": 0.5, "detection_recall": 0.5}
+    assert detection(history, frozenset()) == {"detection_precision": 0.0, "detection_recall": None}
+    assert detection([{"uploads": [[1, [1]]], "rejected_ids": []}], frozenset()) == {
+        "detection_precision": None, "detection_recall": None}
+
+
+def test_krum_at_the_mec_names_scaling_attackers_in_a_run():
+    from cvfl.simulation import run_simulation
+
+    config = blobs_config("attack.fraction=0.25", "attack.kind=scale", "attack.scale=50", "attack.heads=false",
+                          "aggregation.mec=krum", "aggregation.tolerated=3", algorithm="vanilla", rounds=3, seed=2)
+    history, summary = run_simulation(config)
+    assert sum(m["n_rejected"] for m in history) == 3 * 3  # n − f kept each round
+    assert summary["detection_recall"] == 1.0  # every scaled update was left out

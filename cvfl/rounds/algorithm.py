@@ -39,6 +39,7 @@ class AlgorithmState:
     """The server's model versions; algorithms extend it with what else they carry."""
 
     versions: tuple[np.ndarray, ...]
+    rejected: tuple[int, ...] = ()  # senders whose updates the last aggregation left out (robust rules)
 
 
 @dataclass(frozen=True)

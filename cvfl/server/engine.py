@@ -190,6 +190,9 @@ class RoundEngine:
             "n_lost": len(outcome.lost),
             # the emulated ground truth (attack.fraction): malicious vehicles whose training reached the MEC
             "n_attackers_participating": len(self._attackers & {c for r in outcome.received for c in r.contributors}),
+            # senders whose update the MEC's aggregation rule left out (aggregation.mec; none with fedavg)
+            "rejected_ids": list(getattr(self.state.algorithm, "rejected", ())),
+            "n_rejected": len(getattr(self.state.algorithm, "rejected", ())),
             "rb_used": plan.resource_blocks_used,
             "matching_objective": info.matching_objective,
             "test_accuracy": float(self.test_accuracy(self.state.versions, preferred)),

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from cvfl.common.attacks import malicious_ids
 from cvfl.common.channel import RadioParams
 from cvfl.common.config import Config, dumps_config
 from cvfl.common.errors import QuorumLost
@@ -124,6 +125,24 @@ def summarize(history: Sequence[dict], wall_seconds: float, vehicles_joined: int
     }
 
 
+def detection(history: Sequence[dict], attackers: frozenset[int]) -> dict:
+    """Return the precision and recall of the MEC's rejections against the emulated truth.
+
+    An upload is poisoned when a malicious vehicle contributed to it (its own, or its
+    head's aggregate); precision is None without rejections, recall None without poison.
+    """
+    hits = rejected_total = poisoned_total = 0
+    for m in history:
+        rejected = set(m.get("rejected_ids", ()))
+        for sender, contributors in m["uploads"]:
+            poisoned = bool(attackers & set(contributors))
+            hits += poisoned and sender in rejected
+            poisoned_total += poisoned
+        rejected_total += len(rejected)
+    return {"detection_precision": hits / rejected_total if rejected_total else None,
+            "detection_recall": hits / poisoned_total if poisoned_total else None}
+
+
 def run_engine(
     engine: RoundEngine, config: Config, outputs: RunOutputs | None = None,
     on_round: Callable[[dict], None] | None = None, started: float | None = None,
@@ -157,7 +176,9 @@ def run_engine(
 
     def finish(status: str) -> dict:
         joined = config.run.vehicles if vehicles_joined is None else vehicles_joined
-        summary = summarize(history, time.perf_counter() - started, joined, config.run.vehicles) | {
+        attackers = malicious_ids(config.run.vehicles, config.attack.fraction, config.run.seed)
+        summary = summarize(history, time.perf_counter() - started, joined, config.run.vehicles) | detection(
+            history, attackers) | {
             "vehicles_lost": int(vehicles_lost()) if vehicles_lost is not None else 0,
             "resumed_from_round": first_round - 1,
             "status": status,

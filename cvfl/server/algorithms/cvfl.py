@@ -199,12 +199,14 @@ class Cvfl:
         return head_aggregate(self.config, updates)  # eq. 1 (fedavg), first tier, or the configured robust rule
 
     def aggregate(self, state: CvflState, info: PlanInfo, outcome: RoundOutcome) -> CvflState:
+        state = replace(state, rejected=())
         updates = [r.update for r in outcome.received]
         if not info.clustering_round:
             if not updates:
                 return state
             # eq. 1 (or the configured robust rule), per model version
-            return replace(state, versions=mec_apply(self.config, state.versions, outcome.received))
+            versions, rejected = mec_apply(self.config, state.versions, outcome.received)
+            return replace(state, versions=versions, rejected=rejected)
         state = replace(state, clustering_attempts=state.clustering_attempts + 1)
         if len(updates) < 2:
             if updates:  # a lone raw update still moves the one model

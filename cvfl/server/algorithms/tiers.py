@@ -32,15 +32,21 @@ def head_aggregate(config: Config, updates: Sequence[Update]) -> Update:
     return robust_aggregate(config.aggregation.head, finite, robust_params(config)).update
 
 
-def mec_apply(config: Config, versions: Sequence[np.ndarray], received: Sequence[Received]) -> tuple[np.ndarray, ...]:
-    """Return every model version moved by the MEC's rule over its own received updates (second tier)."""
-    result = list(versions)
+def mec_apply(config: Config, versions: Sequence[np.ndarray],
+              received: Sequence[Received]) -> tuple[tuple[np.ndarray, ...], tuple[int, ...]]:
+    """Return every model version moved by the MEC's rule over its own received updates (second tier), and
+    the senders whose updates the rule left out (sorted)."""
+    result, rejected = list(versions), set()
     for version in sorted({r.update.model_version for r in received}):
         if not 0 <= version < len(result):
             raise ValueError(f"update for unknown model version {version}")
-        updates = [r.update for r in received if r.update.model_version == version and np.isfinite(r.update.delta).all()]
-        if not updates:
+        mine = [r for r in received if r.update.model_version == version]
+        ok = [bool(np.isfinite(r.update.delta).all()) for r in mine]
+        finite = [r for r, good in zip(mine, ok) if good]
+        rejected |= {r.sender_id for r, good in zip(mine, ok) if not good}
+        if not finite:
             continue
-        mean = robust_aggregate(config.aggregation.mec, updates, robust_params(config)).update
-        result[version] = (result[version].astype(np.float64) + mean.delta).astype(np.float32)
-    return tuple(result)
+        outcome = robust_aggregate(config.aggregation.mec, [r.update for r in finite], robust_params(config))
+        rejected |= {r.sender_id for i, r in enumerate(finite) if i not in outcome.accepted}
+        result[version] = (result[version].astype(np.float64) + outcome.update.delta).astype(np.float32)
+    return tuple(result), tuple(sorted(rejected))
