@@ -72,3 +72,16 @@ def test_krum_at_the_mec_names_scaling_attackers_in_a_run():
     history, summary = run_simulation(config)
     assert sum(m["n_rejected"] for m in history) == 3 * 3  # n − f kept each round
     assert summary["detection_recall"] == 1.0  # every scaled update was left out
+
+
+def test_a_sender_rejected_r_rounds_in_a_row_is_no_longer_made_head():
+    from cvfl.simulation import run_simulation
+
+    overrides = ("attack.fraction=0.25", "attack.kind=scale", "attack.scale=50", "aggregation.mec=krum",
+                 "aggregation.tolerated=2", "aggregation.quarantine_rounds=1")
+    history, _ = run_simulation(blobs_config(*overrides, rounds=5, seed=3))
+    for before, after in zip(history, history[1:]):
+        assert not set(before["rejected_ids"]) & set(after["cluster_heads"]), (before["round"], before["rejected_ids"])
+    assert any(m["rejected_ids"] for m in history)
+    free, _ = run_simulation(blobs_config(*overrides[:-1], rounds=5, seed=3))  # without quarantine they may lead
+    assert [m["cluster_heads"] for m in free] != [m["cluster_heads"] for m in history]

@@ -178,6 +178,8 @@ class AggregationConfig:
     trim_ratio: float = 0.2  # trimmed-mean: the share cut at each end, per coordinate
     tolerated: int = 1  # krum: attackers tolerated, f
     clip_multiple: float = 1.0  # norm-clip, flame: the norm bound as a multiple of the median norm
+    # a sender the MEC's rule rejected this many rounds in a row is no longer made cluster-head (0: never)
+    quarantine_rounds: int = 0
 
 
 @dataclass
@@ -271,6 +273,7 @@ _MINIMUM = {
     ("aggregation", "trim_ratio"): (0, True),
     ("aggregation", "tolerated"): (0, True),
     ("aggregation", "clip_multiple"): (0, False),
+    ("aggregation", "quarantine_rounds"): (0, True),
 }
 
 

@@ -61,6 +61,7 @@ class RoundContext:
     deadline_s: np.ndarray  # V2I deadline: standing time, capped by radio.round_deadline_s
     age_rounds: np.ndarray  # rounds since each vehicle last took part
     model_bits: int
+    head_ineligible: frozenset[int] = frozenset()  # vehicle ids the algorithm will not make cluster-heads
 
 
 @runtime_checkable

@@ -38,6 +38,7 @@ class CvflState(AlgorithmState):
     cluster_next_round: bool = False  # Step 5 is due: the accuracy stalled, or a raw round collected too little
     clustering_attempts: int = 0  # Step 5 rounds run so far
     accuracy_history: tuple[float, ...] = ()  # mean local accuracy after each round
+    rejection_streaks: tuple[int, ...] = ()  # per vehicle: rounds in a row the MEC's rule rejected its upload
 
 
 class Cvfl:
@@ -78,10 +79,12 @@ class Cvfl:
         ``priority`` (aligned with ``context.ids``) replaces I_k / c_k as the order of the visit.
         """
         cfg = self.config
+        # a vehicle the algorithm will not make head is, to Algorithm 1, one that cannot make a head's deadline
+        ineligible = np.isin(context.ids, list(context.head_ineligible))
         return scheduling.select_cluster_heads(
             self.diversity(context),
             context.world.v2i_rate_bps[context.ids],
-            context.deadline_s,
+            np.where(ineligible, 0.0, context.deadline_s),
             context.estimate_s,
             context.model_bits,
             cfg.cluster.delta_s,
@@ -99,7 +102,7 @@ class Cvfl:
         v2v_rate_bps = context.world.v2v_rate_bps[np.ix_(ids, ids)]
         link_lifetime_s = context.world.link_lifetime_s[np.ix_(ids, ids)]
         tick = time.perf_counter()
-        schedule = self.select_heads(context)
+        schedule = self.select_heads(replace(context, head_ineligible=self.quarantined(state)))
         schedule_seconds = time.perf_counter() - tick
         heads = np.asarray(schedule.heads, dtype=np.int64)
         preferences = np.stack([f.preferences for f in context.feedback])
@@ -206,7 +209,8 @@ class Cvfl:
                 return state
             # eq. 1 (or the configured robust rule), per model version
             versions, rejected = mec_apply(self.config, state.versions, outcome.received)
-            return replace(state, versions=versions, rejected=rejected)
+            return replace(state, versions=versions, rejected=rejected,
+                           rejection_streaks=self._streaks(state, outcome, rejected))
         state = replace(state, clustering_attempts=state.clustering_attempts + 1)
         if len(updates) < 2:
             if updates:  # a lone raw update still moves the one model
@@ -219,6 +223,18 @@ class Cvfl:
             np.stack([u.delta for u in updates]), self.config.clustering.max_clusters, self.config.clustering.linkage
         )
         return replace(state, versions=tuple(clustering.model_versions_from_clusters(state.versions[0], updates, labels)))
+
+    def quarantined(self, state: CvflState) -> frozenset[int]:
+        """Return the vehicles rejected ``aggregation.quarantine_rounds`` rounds in a row: no longer heads."""
+        rounds = self.config.aggregation.quarantine_rounds
+        return frozenset(k for k, n in enumerate(state.rejection_streaks) if rounds and n >= rounds)
+
+    def _streaks(self, state: CvflState, outcome: RoundOutcome, rejected: Sequence[int]) -> tuple[int, ...]:
+        """Return each vehicle's rejection streak after this round: +1 if rejected, 0 if accepted, else kept."""
+        streaks = list(state.rejection_streaks or (0,) * self.config.run.vehicles)
+        for r in outcome.received:
+            streaks[r.sender_id] = streaks[r.sender_id] + 1 if r.sender_id in rejected else 0
+        return tuple(streaks)
 
     def observe(self, state: CvflState, local_accuracy_mean: float) -> CvflState:
         """Return the state with Step 5 due when the accuracy stalled for ``clustering.stall_rounds``."""
