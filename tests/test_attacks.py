@@ -88,3 +88,33 @@ def test_a_free_riding_head_drops_its_members_and_a_label_flipper_reports_the_sa
     inflater = VehicleAgent(data, setup.task, config.training, 1, Attack("sample-inflation", scale=4))
     assert inflater.num_samples == 4 * honest.num_samples and inflater.label_histogram.sum() == inflater.num_samples
     assert inflater.batch_seconds == 0.0
+
+
+def test_attack_vehicles_names_malicious_ids_besides_the_drawn_ones():
+    config = blobs_config("attack.vehicles='2, 7'", seed=3)
+    assert {k for k in range(12) if attack_of(config, k)} == {2, 7}
+    for bad in ("attack.vehicles='12'", "attack.vehicles='a'", "attack.vehicles='-1'"):
+        with pytest.raises(ConfigError, match="attack.vehicles"):
+            blobs_config(bad)
+
+
+@pytest.mark.slow
+def test_a_vehicle_started_with_attack_behaves_as_its_twin_in_simulate(tmp_path):
+    """`cvfl-vehicle --attack sign-flip` by hand ≡ `attack.vehicles` in simulate: same schedule, same rejections."""
+    from tests.conftest import CvflServer, assert_same_metrics
+
+    base = ("aggregation.mec=krum", "aggregation.tolerated=1")
+    config = blobs_config(*base, vehicles=6, rounds=3, seed=8)
+    twin = blobs_config(*base, "attack.vehicles='2'", "attack.kind=sign-flip", "attack.scale=5", vehicles=6, rounds=3, seed=8)
+    simulated, _ = run_simulation(twin)
+    with CvflServer(config, tmp_path) as server:
+        for k in range(6):
+            server.start_vehicle(*(["--attack", "sign-flip", "--attack-scale", "5"] if k == 2 else []), vehicle_id=k)
+        server.next("done")
+        assert server.process.wait(timeout=60) == 0
+        networked = server.metrics()
+    assert any(m["rejected_ids"] for m in simulated)
+    # the server cannot know about a process started with --attack: its ground truth says no attacker
+    assert all(m["n_attackers_participating"] == 0 for m in networked)
+    assert_same_metrics([m | {"n_attackers_participating": 0} for m in networked],
+                        [m | {"n_attackers_participating": 0} for m in simulated])

@@ -26,10 +26,17 @@ from cvfl.common.config import Config
 from cvfl.common.seeding import rng
 
 
-def malicious_ids(num_vehicles: int, fraction: float, seed: int) -> frozenset[int]:
-    """Return the ids of the round(fraction × K) malicious vehicles, drawn from the run's seed."""
+def malicious_ids(num_vehicles: int, fraction: float, seed: int, named: str = "") -> frozenset[int]:
+    """Return the ids of the round(fraction × K) malicious vehicles drawn from the run's seed, and those ``named``
+    ("3,7": ``attack.vehicles``)."""
     count = round(fraction * num_vehicles)
-    return frozenset(int(k) for k in rng(seed, "attack").choice(num_vehicles, size=count, replace=False))
+    drawn = {int(k) for k in rng(seed, "attack").choice(num_vehicles, size=count, replace=False)}
+    return frozenset(drawn | {int(k) for k in named.split(",") if k.strip()})
+
+
+def run_attackers(config: Config) -> frozenset[int]:
+    """Return the malicious vehicles of a run's configuration (``attack.fraction`` and ``attack.vehicles``)."""
+    return malicious_ids(config.run.vehicles, config.attack.fraction, config.run.seed, config.attack.vehicles)
 
 
 @dataclass(frozen=True)
@@ -86,7 +93,7 @@ def attack_of(config: Config, vehicle_id: int, kind: str | None = None, scale: f
     ``kind`` (and ``scale``) a vehicle process was started with; None for an honest vehicle."""
     a = config.attack
     if kind is None:
-        if vehicle_id not in malicious_ids(config.run.vehicles, a.fraction, config.run.seed):
+        if vehicle_id not in run_attackers(config):
             return None
         kind = a.kind
     return Attack(kind, a.scale if scale is None else scale, a.start_round, a.heads, config.run.seed)

@@ -162,6 +162,7 @@ class AttackConfig:
     """Emulated poisoning (none by default): which vehicles are malicious, chosen by run.seed, and what they do."""
 
     fraction: float = 0.0  # share of the vehicles that are malicious
+    vehicles: str = ""  # and these, by id: "3,7" (the twin of a hand-started `cvfl-vehicle --attack`)
     kind: str = "scale"  # scale | sign-flip | gaussian | label-flip | sample-inflation | free-rider
     # scale: Δ×s; sign-flip: Δ×(−s); gaussian: noise of std s × rms(Δ); sample-inflation: claims ×s
     scale: float = 10.0
@@ -357,6 +358,10 @@ def validate(config: Config) -> Config:
                         ("attack.fraction", config.attack.fraction)):
         if value > 1:
             raise ConfigError(f"{name} = {value} must be ≤ 1")
+    for item in filter(None, (part.strip() for part in config.attack.vehicles.split(","))):
+        if not item.isdigit() or int(item) >= config.run.vehicles:
+            raise ConfigError(f"attack.vehicles = {config.attack.vehicles!r}: expected comma-separated vehicle ids "
+                              f"0..{config.run.vehicles - 1}")
     if config.aggregation.trim_ratio >= 0.5:
         raise ConfigError(f"aggregation.trim_ratio = {config.aggregation.trim_ratio} must be < 0.5 (it is cut at each end)")
     if config.data.min_shards > config.data.max_shards:

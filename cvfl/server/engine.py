@@ -20,7 +20,7 @@ from typing import Protocol
 
 import numpy as np
 
-from cvfl.common.attacks import malicious_ids
+from cvfl.common.attacks import run_attackers
 from cvfl.common.channel import training_time_s
 from cvfl.common.config import Config
 from cvfl.common.seeding import rng
@@ -78,7 +78,7 @@ class RoundEngine:
         self.config = config
         self.world = world
         self.fleet = fleet
-        self._attackers = malicious_ids(config.run.vehicles, config.attack.fraction, config.run.seed)
+        self._attackers = run_attackers(config)
         self.algorithm = algorithm
         self.model_bits = int(model_bits)
         self.test_accuracy = test_accuracy

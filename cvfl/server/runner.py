@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from cvfl.common.attacks import malicious_ids
+from cvfl.common.attacks import run_attackers
 from cvfl.common.channel import RadioParams
 from cvfl.common.config import Config, dumps_config
 from cvfl.common.errors import QuorumLost
@@ -176,7 +176,7 @@ def run_engine(
 
     def finish(status: str) -> dict:
         joined = config.run.vehicles if vehicles_joined is None else vehicles_joined
-        attackers = malicious_ids(config.run.vehicles, config.attack.fraction, config.run.seed)
+        attackers = run_attackers(config)
         summary = summarize(history, time.perf_counter() - started, joined, config.run.vehicles) | detection(
             history, attackers) | {
             "vehicles_lost": int(vehicles_lost()) if vehicles_lost is not None else 0,
