@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from cvfl.common.aggregation import reweighted
 from cvfl.common.attacks import attack_of
 from cvfl.common.config import Config
 from cvfl.rounds.algorithm import Algorithm
@@ -63,7 +64,9 @@ class LocalFleet:
                 on_time = {m: trained[m][0] for m in p.members if member_on_time(by_id[m])}
                 members = self.agents[p.vehicle_id].as_head(on_time, plan.round_index)
                 accepted = [m for m in p.members if m in members]
-                aggregate = self.algorithm.aggregate_head([update] + [members[m] for m in accepted])
+                # each update weighted by its vehicle's bounded claim, as the plan says
+                aggregate = self.algorithm.aggregate_head(
+                    [reweighted(update, p.weight)] + [reweighted(members[m], by_id[m].weight) for m in accepted])
                 losses = {p.vehicle_id: loss} | {m: trained[m][1] for m in p.members}
                 uploads[p.vehicle_id] = Upload(p.vehicle_id, aggregate, (p.vehicle_id, *accepted), losses)
         return settle(plan, uploads)

@@ -29,6 +29,11 @@ class Update:
             raise ValueError(f"an update is a flat vector, got shape {self.delta.shape}")
 
 
+def reweighted(update: Update, weight: int) -> Update:
+    """Return ``update`` weighted by ``weight`` instead of its sample count (0: as it is)."""
+    return update if weight <= 0 or weight == update.num_samples else Update(update.delta, weight, update.model_version)
+
+
 def fedavg(updates: Sequence[Update]) -> Update:
     """Return the sample-weighted mean of ``updates``, carrying their sample total (eq. 1)."""
     if not updates:

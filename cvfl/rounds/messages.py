@@ -43,6 +43,7 @@ class VehiclePlan:
     arrival_s: float = 0.0  # arrival of its upload at its receiver
     deadline_s: float = float("inf")  # its receiver refuses it after this
     collect_deadline_s: float = float("inf")  # heads: last arrival accepted from a member
+    weight: int = 0  # its update's weight in eq. 1: its bounded sample claim (0: its claim as sent)
 
 
 @dataclass(frozen=True)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
+from cvfl.common.aggregation import Update, reweighted
 from cvfl.rounds.messages import Received, RoundOutcome, RoundPlan, Upload, VehiclePlan, uploaders
 from cvfl.rounds.timeline import on_time
 
@@ -16,6 +17,12 @@ from cvfl.rounds.timeline import on_time
 def member_on_time(member: VehiclePlan) -> bool:
     """Return whether a member's update reaches its cluster-head in time (link lifetime and T_h)."""
     return on_time(member.arrival_s, member.deadline_s)
+
+
+def _weighted(upload: Upload, planned: Mapping[int, VehiclePlan]) -> Update:
+    """Return the upload's update weighted by its contributors' planned (bounded) weights, when the plan has them."""
+    weights = [planned[c].weight if c in planned else 0 for c in upload.contributors]
+    return reweighted(upload.update, sum(weights) if all(weights) else 0)
 
 
 def settle(plan: RoundPlan, uploads: Mapping[int, Upload]) -> RoundOutcome:
@@ -26,13 +33,13 @@ def settle(plan: RoundPlan, uploads: Mapping[int, Upload]) -> RoundOutcome:
     by no received upload is lost. ``train_loss`` holds the losses every upload
     reported (a refused upload's too: its sender trained), for planned vehicles only.
     """
+    planned = plan.by_id()
     received = [
-        Received(p.vehicle_id, uploads[p.vehicle_id].update, uploads[p.vehicle_id].contributors)
+        Received(p.vehicle_id, _weighted(uploads[p.vehicle_id], planned), uploads[p.vehicle_id].contributors)
         for p in uploaders(plan)
         if p.vehicle_id in uploads and on_time(p.arrival_s, p.deadline_s)
     ]
     delivered = {c for r in received for c in r.contributors}
-    planned = plan.by_id()
     losses = {k: loss for u in uploads.values() for k, loss in u.losses.items() if k in planned}
     return RoundOutcome(
         received=received,

@@ -21,6 +21,7 @@ from typing import Protocol
 import numpy as np
 
 from cvfl.common.attacks import run_attackers
+from cvfl.server.claims import bound_feedback, with_weights
 from cvfl.common.channel import training_time_s
 from cvfl.common.config import Config
 from cvfl.common.seeding import rng
@@ -98,14 +99,18 @@ class RoundEngine:
     def step(self, round_index: int, feedback: list[Feedback]) -> tuple[dict, list[Feedback]]:
         """Return this round's metrics and the next round's feedback."""
         started = time.perf_counter()
+        a = self.config.aggregation
+        feedback, capped = bound_feedback(feedback, a.claim_cap, a.batch_floor)  # what the planner may believe
         context = self._context(round_index, feedback)
         plan, info = self.algorithm.plan(self.state.algorithm, context)
+        plan = with_weights(plan, {f.vehicle_id: f.num_samples for f in feedback})
         outcome = self.fleet.execute(plan, self.state.versions)
         algorithm_state = self.algorithm.aggregate(self.state.algorithm, info, outcome)
         self.state = EngineState(algorithm_state, self._aged(outcome),
                                  (*self.state.elapsed_history, self._round_duration(plan)))
         next_feedback = self.fleet.feedback(round_index + 1, self.state.versions)
         metrics = self._metrics(round_index, plan, outcome, info, next_feedback)
+        metrics["capped_ids"] = list(capped)
         self.state.algorithm = self.algorithm.observe(self.state.algorithm, metrics["local_accuracy_mean"])
         metrics["wall_seconds"] = time.perf_counter() - started
         return metrics, next_feedback

@@ -371,7 +371,8 @@ class RemoteFleet:
             role=p.role, model_version=p.model_version, head_id=p.head_id,
             head_address=head.v2v_address if head is not None else "",
             members=[pb.MemberSlot(vehicle_id=m, arrival_s=self.plans[m].arrival_s, deadline_s=self.plans[m].deadline_s,
-                                   num_samples=self.samples.get(m, 0)) for m in p.members],
+                                   num_samples=self.samples.get(m, 0), weight=self.plans[m].weight) for m in p.members],
+            weight=p.weight,
             resource_blocks=list(p.resource_blocks), ready_s=p.ready_s, arrival_s=p.arrival_s,
             deadline_s=p.deadline_s, collect_deadline_s=p.collect_deadline_s, member_wait_s=self.grace_s / 2,
         )

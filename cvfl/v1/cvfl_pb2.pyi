@@ -48,19 +48,21 @@ class SubscribeRequest(_message.Message):
     def __init__(self, protocol_version: _Optional[int] = ..., vehicle_id: _Optional[int] = ...) -> None: ...
 
 class MemberSlot(_message.Message):
-    __slots__ = ("vehicle_id", "arrival_s", "deadline_s", "num_samples")
+    __slots__ = ("vehicle_id", "arrival_s", "deadline_s", "num_samples", "weight")
     VEHICLE_ID_FIELD_NUMBER: _ClassVar[int]
     ARRIVAL_S_FIELD_NUMBER: _ClassVar[int]
     DEADLINE_S_FIELD_NUMBER: _ClassVar[int]
     NUM_SAMPLES_FIELD_NUMBER: _ClassVar[int]
+    WEIGHT_FIELD_NUMBER: _ClassVar[int]
     vehicle_id: int
     arrival_s: float
     deadline_s: float
     num_samples: int
-    def __init__(self, vehicle_id: _Optional[int] = ..., arrival_s: _Optional[float] = ..., deadline_s: _Optional[float] = ..., num_samples: _Optional[int] = ...) -> None: ...
+    weight: int
+    def __init__(self, vehicle_id: _Optional[int] = ..., arrival_s: _Optional[float] = ..., deadline_s: _Optional[float] = ..., num_samples: _Optional[int] = ..., weight: _Optional[int] = ...) -> None: ...
 
 class Plan(_message.Message):
-    __slots__ = ("role", "model_version", "head_id", "head_address", "members", "resource_blocks", "ready_s", "arrival_s", "deadline_s", "collect_deadline_s", "member_wait_s")
+    __slots__ = ("role", "model_version", "head_id", "head_address", "members", "resource_blocks", "ready_s", "arrival_s", "deadline_s", "collect_deadline_s", "member_wait_s", "weight")
     ROLE_FIELD_NUMBER: _ClassVar[int]
     MODEL_VERSION_FIELD_NUMBER: _ClassVar[int]
     HEAD_ID_FIELD_NUMBER: _ClassVar[int]
@@ -72,6 +74,7 @@ class Plan(_message.Message):
     DEADLINE_S_FIELD_NUMBER: _ClassVar[int]
     COLLECT_DEADLINE_S_FIELD_NUMBER: _ClassVar[int]
     MEMBER_WAIT_S_FIELD_NUMBER: _ClassVar[int]
+    WEIGHT_FIELD_NUMBER: _ClassVar[int]
     role: str
     model_version: int
     head_id: int
@@ -83,7 +86,8 @@ class Plan(_message.Message):
     deadline_s: float
     collect_deadline_s: float
     member_wait_s: float
-    def __init__(self, role: _Optional[str] = ..., model_version: _Optional[int] = ..., head_id: _Optional[int] = ..., head_address: _Optional[str] = ..., members: _Optional[_Iterable[_Union[MemberSlot, _Mapping]]] = ..., resource_blocks: _Optional[_Iterable[int]] = ..., ready_s: _Optional[float] = ..., arrival_s: _Optional[float] = ..., deadline_s: _Optional[float] = ..., collect_deadline_s: _Optional[float] = ..., member_wait_s: _Optional[float] = ...) -> None: ...
+    weight: int
+    def __init__(self, role: _Optional[str] = ..., model_version: _Optional[int] = ..., head_id: _Optional[int] = ..., head_address: _Optional[str] = ..., members: _Optional[_Iterable[_Union[MemberSlot, _Mapping]]] = ..., resource_blocks: _Optional[_Iterable[int]] = ..., ready_s: _Optional[float] = ..., arrival_s: _Optional[float] = ..., deadline_s: _Optional[float] = ..., collect_deadline_s: _Optional[float] = ..., member_wait_s: _Optional[float] = ..., weight: _Optional[int] = ...) -> None: ...
 
 class Instruction(_message.Message):
     __slots__ = ("kind", "round", "protocol_version", "num_versions", "plan")

@@ -17,6 +17,7 @@ import grpc
 import numpy as np
 import torch
 
+from cvfl.common.aggregation import reweighted
 from cvfl.common.attacks import attack_of
 from cvfl.common.config import Config, loads_config
 from cvfl.common.errors import CvflError
@@ -252,8 +253,11 @@ class VehicleSession:
             accepted, losses = self.head.collect(collect_wait_s + plan.member_wait_s)
             accepted = self.agent.as_head(accepted, round_index)
             members = sorted(accepted)
-            update = self.algorithm.aggregate_head([update] + [accepted[m] for m in members])
-            header.num_samples = update.num_samples
+            weight = {slot.vehicle_id: slot.weight for slot in plan.members}  # bounded claims, as the MEC planned
+            # the header states the claims (the MEC checks them); the aggregate weighs the bounded ones
+            header.num_samples = update.num_samples + sum(accepted[m].num_samples for m in members)
+            update = self.algorithm.aggregate_head(
+                [reweighted(update, plan.weight)] + [reweighted(accepted[m], weight[m]) for m in members])
             header.member_losses_ids.extend(sorted(losses))  # refused members trained too: train_loss counts them
             header.member_losses.extend(losses[m] for m in sorted(losses))
             header.contributors.extend([self.vehicle_id, *members])
