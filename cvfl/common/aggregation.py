@@ -34,16 +34,21 @@ def reweighted(update: Update, weight: int) -> Update:
     return update if weight <= 0 or weight == update.num_samples else Update(update.delta, weight, update.model_version)
 
 
-def fedavg(updates: Sequence[Update]) -> Update:
-    """Return the sample-weighted mean of ``updates``, carrying their sample total (eq. 1)."""
+def check_compatible(updates: Sequence[Update], action: str = "average") -> None:
+    """Raise ValueError unless ``updates`` is a non-empty list of one model version and one shape."""
     if not updates:
-        raise ValueError("cannot average an empty list of updates")
+        raise ValueError(f"cannot {action} an empty list of updates")
     versions = {u.model_version for u in updates}
     if len(versions) != 1:
-        raise ValueError(f"cannot average updates of different model versions {sorted(versions)}")
+        raise ValueError(f"cannot {action} updates of different model versions {sorted(versions)}")
     shapes = {u.delta.shape for u in updates}
     if len(shapes) != 1:
-        raise ValueError(f"cannot average updates of different shapes {sorted(shapes)}")
+        raise ValueError(f"cannot {action} updates of different shapes {sorted(shapes)}")
+
+
+def fedavg(updates: Sequence[Update]) -> Update:
+    """Return the sample-weighted mean of ``updates``, carrying their sample total (eq. 1)."""
+    check_compatible(updates)
     total = sum(u.num_samples for u in updates)
     # float64 accumulation: the two tiers must agree with flat FedAvg to 1e-6
     mean = np.zeros(updates[0].delta.shape, dtype=np.float64)

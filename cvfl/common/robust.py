@@ -32,8 +32,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.distance import pdist, squareform
 
+from cvfl.common.aggregation import Update, check_compatible, fedavg
 from cvfl.common.choices import AGGREGATION_RULES
-from cvfl.common.aggregation import Update, fedavg
 
 RULES = AGGREGATION_RULES
 
@@ -143,14 +143,7 @@ def floor_seconds(values: Sequence[float], floor: float) -> np.ndarray:
 
 def _stack(updates: Sequence[Update]) -> np.ndarray:
     """Return the deltas as one (n, P) float64 array, after fedavg's input checks."""
-    if not updates:
-        raise ValueError("cannot aggregate an empty list of updates")
-    versions = {u.model_version for u in updates}
-    if len(versions) != 1:
-        raise ValueError(f"cannot aggregate updates of different model versions {sorted(versions)}")
-    shapes = {u.delta.shape for u in updates}
-    if len(shapes) != 1:
-        raise ValueError(f"cannot aggregate updates of different shapes {sorted(shapes)}")
+    check_compatible(updates, "aggregate")
     deltas = np.stack([u.delta for u in updates]).astype(np.float64)
     bad = np.flatnonzero(~np.isfinite(deltas).all(axis=1))
     if bad.size:
