@@ -85,3 +85,15 @@ def test_a_sender_rejected_r_rounds_in_a_row_is_no_longer_made_head():
     assert any(m["rejected_ids"] for m in history)
     free, _ = run_simulation(blobs_config(*overrides[:-1], rounds=5, seed=3))  # without quarantine they may lead
     assert [m["cluster_heads"] for m in free] != [m["cluster_heads"] for m in history]
+
+
+def test_flame_noise_at_the_mec_is_seeded_by_the_round():
+    versions = (np.zeros(16, np.float32),)
+    received = [_received(s, 0, s) for s in range(5)]
+    config = blobs_config("aggregation.mec=flame", "aggregation.noise=0.1")
+    first, _ = mec_apply(config, versions, received, round_index=3)
+    again, _ = mec_apply(config, versions, received, round_index=3)
+    other, _ = mec_apply(config, versions, received, round_index=4)
+    quiet, _ = mec_apply(blobs_config("aggregation.mec=flame"), versions, received, round_index=3)
+    np.testing.assert_array_equal(first[0], again[0])  # the same round: the same noise
+    assert not np.array_equal(first[0], other[0]) and not np.array_equal(first[0], quiet[0])

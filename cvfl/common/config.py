@@ -179,6 +179,7 @@ class AggregationConfig:
     trim_ratio: float = 0.2  # trimmed-mean: the share cut at each end, per coordinate
     tolerated: int = 1  # krum: attackers tolerated, f
     clip_multiple: float = 1.0  # norm-clip, flame: the norm bound as a multiple of the median norm
+    noise: float = 0.0  # flame at the MEC: Gaussian noise of std noise × the norm bound, seeded per round
     # a sample claim enters the weights as at most claim_cap × the round's median claim (0: unbounded)
     claim_cap: float = 3.0
     # a batch time enters the schedule as at least batch_floor × the round's median (0: no floor)
@@ -279,6 +280,7 @@ _MINIMUM = {
     ("aggregation", "tolerated"): (0, True),
     ("aggregation", "clip_multiple"): (0, False),
     ("aggregation", "quarantine_rounds"): (0, True),
+    ("aggregation", "noise"): (0, True),
     ("aggregation", "claim_cap"): (0, True),
     ("aggregation", "batch_floor"): (0, True),
 }

@@ -106,6 +106,7 @@ class RoundOutcome:
     received: list[Received] = field(default_factory=list)
     lost: list[int] = field(default_factory=list)  # planned vehicles whose training did not reach the MEC
     train_loss: dict[int, float] = field(default_factory=dict)  # per vehicle whose update reached a receiver
+    round_index: int = 0  # the round it settles (seeds the MEC's noise, if its rule adds any)
 
 
 def uploaders(plan: RoundPlan) -> Sequence[VehiclePlan]:

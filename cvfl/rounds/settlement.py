@@ -45,4 +45,5 @@ def settle(plan: RoundPlan, uploads: Mapping[int, Upload]) -> RoundOutcome:
         received=received,
         lost=sorted(k for k in planned if k not in delivered),
         train_loss=dict(sorted(losses.items())),
+        round_index=plan.round_index,
     )

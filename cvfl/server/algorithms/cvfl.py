@@ -208,7 +208,7 @@ class Cvfl:
             if not updates:
                 return state
             # eq. 1 (or the configured robust rule), per model version
-            versions, rejected = mec_apply(self.config, state.versions, outcome.received)
+            versions, rejected = mec_apply(self.config, state.versions, outcome.received, outcome.round_index)
             return replace(state, versions=versions, rejected=rejected,
                            rejection_streaks=self._streaks(state, outcome, rejected))
         state = replace(state, clustering_attempts=state.clustering_attempts + 1)

@@ -16,12 +16,15 @@ import numpy as np
 from cvfl.common.aggregation import Update
 from cvfl.common.config import Config
 from cvfl.common.robust import RobustParams, robust_aggregate
+from cvfl.common.seeding import rng
 from cvfl.rounds.messages import Received
 
 
-def robust_params(config: Config) -> RobustParams:
+def robust_params(config: Config, noise: bool = False) -> RobustParams:
+    """Return the rule parameters of ``config``; FLAME's noise only where asked (the MEC: it is seeded per round)."""
     a = config.aggregation
-    return RobustParams(trim_ratio=a.trim_ratio, tolerated=a.tolerated, clip_multiple=a.clip_multiple)
+    return RobustParams(trim_ratio=a.trim_ratio, tolerated=a.tolerated, clip_multiple=a.clip_multiple,
+                        noise=a.noise if noise else 0.0)
 
 
 def head_aggregate(config: Config, updates: Sequence[Update]) -> Update:
@@ -32,10 +35,10 @@ def head_aggregate(config: Config, updates: Sequence[Update]) -> Update:
     return robust_aggregate(config.aggregation.head, finite, robust_params(config)).update
 
 
-def mec_apply(config: Config, versions: Sequence[np.ndarray],
-              received: Sequence[Received]) -> tuple[tuple[np.ndarray, ...], tuple[int, ...]]:
+def mec_apply(config: Config, versions: Sequence[np.ndarray], received: Sequence[Received],
+              round_index: int = 0) -> tuple[tuple[np.ndarray, ...], tuple[int, ...]]:
     """Return every model version moved by the MEC's rule over its own received updates (second tier), and
-    the senders whose updates the rule left out (sorted)."""
+    the senders whose updates the rule left out (sorted). FLAME's noise is drawn from the round's stream."""
     result, rejected = list(versions), set()
     for version in sorted({r.update.model_version for r in received}):
         if not 0 <= version < len(result):
@@ -46,7 +49,8 @@ def mec_apply(config: Config, versions: Sequence[np.ndarray],
         rejected |= {r.sender_id for r, good in zip(mine, ok) if not good}
         if not finite:
             continue
-        outcome = robust_aggregate(config.aggregation.mec, [r.update for r in finite], robust_params(config))
+        noise = rng(config.run.seed, "aggregation-noise", round_index, version)
+        outcome = robust_aggregate(config.aggregation.mec, [r.update for r in finite], robust_params(config, True), noise)
         rejected |= {r.sender_id for i, r in enumerate(finite) if i not in outcome.accepted}
         result[version] = (result[version].astype(np.float64) + outcome.update.delta).astype(np.float32)
     return tuple(result), tuple(sorted(rejected))
