@@ -139,7 +139,8 @@ def _descendants(pid):
 @pytest.mark.parametrize("whole_group", [True, False])
 def test_ctrl_c_on_launch_leaves_no_process_behind(tmp_path, whole_group):
     launcher = subprocess.Popen(
-        [sys.executable, "-m", "cvfl.cli", "launch", "--vehicles", "10", "--rounds", "50", "--out", str(tmp_path), "-q"],
+        # rounds enough that the run cannot end before the signal, however slowly this test is scheduled
+        [sys.executable, "-m", "cvfl.cli", "launch", "--vehicles", "10", "--rounds", "2000", "--out", str(tmp_path), "-q"],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
     deadline = time.monotonic() + 120
     while not (tmp_path / "metrics.jsonl").is_file() or not (tmp_path / "metrics.jsonl").read_text():
