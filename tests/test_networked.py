@@ -141,7 +141,9 @@ def test_ctrl_c_on_launch_leaves_no_process_behind(tmp_path, whole_group):
     launcher = subprocess.Popen(
         # rounds enough that the run cannot end before the signal, however slowly this test is scheduled
         [sys.executable, "-m", "cvfl.cli", "launch", "--vehicles", "10", "--rounds", "2000", "--out", str(tmp_path), "-q"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True,
+        # as from a terminal: a suite started in the background (`cmd &`) inherits SIGINT ignored, and Python keeps it so
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 120
     while not (tmp_path / "metrics.jsonl").is_file() or not (tmp_path / "metrics.jsonl").read_text():
         assert time.monotonic() < deadline and launcher.poll() is None, "the run never started a round"
