@@ -9,7 +9,6 @@ import logging
 import math
 import threading
 from collections.abc import Callable, Iterable, Iterator
-from contextlib import contextmanager
 
 import grpc
 import numpy as np
@@ -90,19 +89,11 @@ def _abort(context: grpc.ServicerContext, exc: Rejected) -> None:
     context.abort(exc.code, exc.detail)
 
 
-class Open:
-    """A gate that admits everyone, for services called only by trusted code (tests)."""
-
-    @staticmethod
-    @contextmanager
-    def admit(context, method: str):
-        yield None
-
-
-def unary(handler: Callable, reply_type: type[Message], gate=Open, method: str = "") -> grpc.RpcMethodHandler:
+def unary(handler: Callable, reply_type: type[Message], gate, method: str) -> grpc.RpcMethodHandler:
     """Return a unary handler that receives raw bytes, so undecodable requests get our message.
 
-    ``gate.admit(context, method)`` admits the call first and gives the handler its caller.
+    ``gate.admit(context, method)`` (a :class:`cvfl.common.guard.Gate`) admits the call first and gives the
+    handler its caller.
     """
 
     def call(raw: bytes, context: grpc.ServicerContext):
@@ -115,7 +106,7 @@ def unary(handler: Callable, reply_type: type[Message], gate=Open, method: str =
     return grpc.unary_unary_rpc_method_handler(call, response_serializer=reply_type.SerializeToString)
 
 
-def client_stream(handler: Callable, reply_type: type[Message], gate=Open, method: str = "") -> grpc.RpcMethodHandler:
+def client_stream(handler: Callable, reply_type: type[Message], gate, method: str) -> grpc.RpcMethodHandler:
     def call(raw_iterator: Iterator[bytes], context: grpc.ServicerContext):
         try:
             with gate.admit(context, method) as caller:
@@ -126,7 +117,7 @@ def client_stream(handler: Callable, reply_type: type[Message], gate=Open, metho
     return grpc.stream_unary_rpc_method_handler(call, response_serializer=reply_type.SerializeToString)
 
 
-def server_stream(handler: Callable, reply_type: type[Message], gate=Open, method: str = "") -> grpc.RpcMethodHandler:
+def server_stream(handler: Callable, reply_type: type[Message], gate, method: str) -> grpc.RpcMethodHandler:
     def call(raw: bytes, context: grpc.ServicerContext):
         try:
             with gate.admit(context, method) as caller:

@@ -17,7 +17,7 @@ import grpc
 
 from cvfl.common.aggregation import Update
 from cvfl.common.guard import Caller, Gate, authorize
-from cvfl.common.wire import PROTOCOL_VERSION, Open, Rejected, check_protocol, client_stream, read_update, reported_losses
+from cvfl.common.wire import PROTOCOL_VERSION, Rejected, check_protocol, client_stream, read_update, reported_losses
 from cvfl.rounds.timeline import on_time
 from cvfl.v1 import cvfl_pb2 as pb
 
@@ -41,7 +41,7 @@ class HeadService:
         self.losses: dict[int, float] = {}  # every member whose update arrived, accepted or too late
         self.resolved: set[int] = set()
         self.open = False
-        self.gate = gate or Open
+        self.gate = gate or Gate(tls=False, max_call_s=max(30.0, 2 * plan_wait_s))  # plaintext: by connection
 
     def handlers(self) -> list[grpc.GenericRpcHandler]:
         return [grpc.method_handlers_generic_handler("cvfl.v1.V2V", {"Submit": client_stream(self._submit, pb.Ack, self.gate, "Submit")})]
@@ -64,12 +64,11 @@ class HeadService:
             self.open = False  # later submissions are refused: the aggregate is being made
             return dict(self.accepted), dict(self.losses)
 
-    def _submit(self, raw_iterator, context, caller: Caller | None) -> pb.Ack:
+    def _submit(self, raw_iterator, context, caller: Caller) -> pb.Ack:
         header, read_tensor = read_update(raw_iterator, self.num_parameters, self.max_bytes, context)
         sender = header.vehicle_id
         check_protocol(header.protocol_version, f"vehicle {sender}")
-        if caller is not None:
-            authorize(caller, sender)
+        authorize(caller, sender)
         loss = reported_losses(header)[sender]
         with self._cond:
             # The member may be faster than this head's instruction stream: wait briefly for the plan.
