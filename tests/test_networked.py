@@ -76,9 +76,10 @@ def test_links_that_break_early_make_every_member_late(tmp_path):
 @pytest.fixture
 def fault_config():
     # parking lot: every vehicle in range and never leaving, so all 10 are scheduled every round;
-    # 30 local epochs make training long enough to kill a vehicle in the middle of it.
+    # 20 local epochs make training long enough to kill a vehicle in the middle of it; 20 rounds leave
+    # several after a restarted vehicle's rejoin (≈ 10 s on a loaded machine) to schedule it again.
     return load_config(None, ["network.grace_s=10", "training.local_epochs=20"],
-                       scenario="parking-lot", vehicles=6, rounds=10, seed=2)
+                       scenario="parking-lot", vehicles=6, rounds=20, seed=2)
 
 
 @pytest.mark.parametrize("victim_role", ["member", "head"])
