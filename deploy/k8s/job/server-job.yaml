@@ -1,0 +1,82 @@
+# A finite run: the MEC server runs the configured rounds and exits; the Job is complete
+# then. A server that fails (e.g. too few vehicles joined in time) is started again in
+# the same pod and resumes from /runs/RUN_NAME/checkpoint.npz, up to backoffLimit times.
+apiVersion: batch/v1
+kind: Job
+metadata:
+  name: cvfl-server
+  labels:
+    app.kubernetes.io/name: cvfl
+    app.kubernetes.io/component: server
+spec:
+  backoffLimit: 3
+  template:
+    metadata:
+      labels:
+        app.kubernetes.io/name: cvfl
+        app.kubernetes.io/component: server
+    spec:
+      restartPolicy: OnFailure  # a failed server restarts in this pod and resumes its run
+      automountServiceAccountToken: false  # the server never calls the Kubernetes API
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001  # the image's user cvfl (docker/Dockerfile)
+        runAsGroup: 10001
+        fsGroup: 10001  # the Secret's files and the results volume are group cvfl's
+      containers:
+        - name: server
+          image: cvfl:latest
+          imagePullPolicy: IfNotPresent
+          command: [sh, /opt/cvfl/server.sh]
+          env:
+            - name: RUN_NAME  # the run's directory on the results volume: /runs/RUN_NAME
+              value: demo
+            - name: WHEN_COMPLETE
+              value: exit
+          ports:
+            - name: grpc
+              containerPort: 50051
+              protocol: TCP
+          readinessProbe:  # the Service sends vehicles here once the server listens
+            tcpSocket:
+              port: grpc
+            periodSeconds: 5
+          resources:
+            requests:
+              cpu: 500m
+              memory: 512Mi
+          securityContext:
+            allowPrivilegeEscalation: false
+          volumeMounts:
+            - name: scripts
+              mountPath: /opt/cvfl
+              readOnly: true
+            - name: config
+              mountPath: /etc/cvfl
+              readOnly: true
+            - name: pki
+              mountPath: /pki
+              readOnly: true
+            - name: dataset
+              mountPath: /data
+              readOnly: true
+            - name: runs
+              mountPath: /runs
+      volumes:
+        - name: scripts
+          configMap:
+            name: cvfl-scripts
+        - name: config
+          configMap:
+            name: cvfl-config
+        - name: pki  # ca.crt, crl.pem, server.crt/.key; never ca.key (docs/kubernetes.md)
+          secret:
+            secretName: cvfl-server-tls
+            defaultMode: 0440
+        - name: dataset  # the IDX files, read-only (kind: deploy/k8s/kind.yaml mounts them into the node)
+          hostPath:
+            path: /usr/share/datasets/fashion-mnist
+            type: Directory
+        - name: runs
+          persistentVolumeClaim:
+            claimName: cvfl-runs
