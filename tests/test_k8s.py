@@ -19,6 +19,7 @@ import re
 import shlex
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -131,7 +132,7 @@ class Pod:
         self.bin.mkdir(exist_ok=True)
         for program in (*SCRIPTS, "sleep"):  # each records its argv, NUL-separated, and exits 0
             stand_in = self.bin / program
-            stand_in.write_text(f'#!/bin/sh\nprintf "%s\\0" "{program}" "$@" > "$ARGV_LOG"\n')
+            stand_in.write_text(f'#!/bin/sh\necho $$ > "$ARGV_LOG.pid"\nprintf "%s\\0" "{program}" "$@" > "$ARGV_LOG"\n')
             stand_in.chmod(0o755)
 
     def host_path(self, path: str) -> Path:
@@ -148,10 +149,15 @@ class Pod:
             text = re.sub(rf"(?<![\w/]){re.escape(target)}(?=/|\b|$)", str(self.paths[target]), text)
         log = self.tmp / "argv"
         log.unlink(missing_ok=True)
+        Path(f"{log}.pid").unlink(missing_ok=True)
         env = {"PATH": f"{self.bin}:/usr/bin:/bin", "ARGV_LOG": str(log), **self.env, **(extra_env or {})}
-        done = subprocess.run(["sh", "-c", text], env=env, capture_output=True, text=True)
+        shell = subprocess.Popen(["sh", "-c", text], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        stdout, stderr = shell.communicate()
+        done = subprocess.CompletedProcess(shell.args, shell.returncode, stdout, stderr)
         if not log.exists():
+            self.execed = None
             return done, None
+        self.execed = int(Path(f"{log}.pid").read_text()) == shell.pid  # the program took the shell's place: PID 1
         argv = log.read_bytes().decode().split("\0")[:-1]
         for target in sorted(self.paths, key=len, reverse=True):  # tmp -> container paths
             argv = [word.replace(str(self.paths[target]), target) for word in argv]
@@ -301,7 +307,7 @@ def test_the_server_command_parses_and_mounts_what_it_reads_and_writes(overlay, 
     mec = server(objects)
     pod = Pod(objects, mec, container(mec, "server"), tmp_path)
     done, argv = pod.run()
-    assert done.returncode == 0 and argv[0] == "cvfl-server", done.stderr
+    assert done.returncode == 0 and argv[0] == "cvfl-server" and pod.execed, done.stderr
     params = parse_cli(argv)
     assert params["force"] and not params["resume"]  # nothing in /runs/RUN_NAME yet: the run starts
     # it reads its config, the data set and its PKI read-only; writes its run on the claim
@@ -380,7 +386,7 @@ def test_statefulset_ordinals_are_vehicle_ids_and_select_their_certificates(tmp_
         for name in ("ca.crt", "crl.pem"):  # the Secret's items at /tls
             shutil.copy(pki / name, main.host_path(f"/tls/{name}"))
         done, argv = main.run()
-        assert done.returncode == 0 and argv[0] == "cvfl-vehicle", done.stderr
+        assert done.returncode == 0 and argv[0] == "cvfl-vehicle" and main.execed, done.stderr
         params = parse_cli(argv)
         assert params["vehicle_id"] == str(ordinal)
         assert (str(params["tls_cert"]), str(params["tls_key"])) == (f"/pki/vehicle-{ordinal}.crt", f"/pki/vehicle-{ordinal}.key")
@@ -414,6 +420,20 @@ def test_a_vehicle_on_ipv6_advertises_a_bracketed_address(tmp_path):
     vehicles = the(objects, "StatefulSet", "cvfl-vehicle")
     pod = Pod(objects, vehicles, container(vehicles, "vehicle"), tmp_path, {"POD_NAME": "cvfl-vehicle-3", "POD_IP": "fd00:10:244::7"})
     assert parse_cli(pod.run()[1])["v2v_advertise"] == "[fd00:10:244::7]:50052"
+
+
+def test_a_deleted_pod_stops_its_program_at_once():
+    """As PID 1 a process gets only the signals it handles: Python's SIGINT, not the SIGTERM Kubernetes sends."""
+    for where, _, workload in pod_specs():
+        if where == "tools":
+            continue
+        for box in pod_template(workload)["spec"]["containers"]:
+            assert box["lifecycle"]["preStop"]["exec"]["command"] == ["sh", "-c", "kill -INT 1"], box["name"]
+    # the programs, once imported, still stop on SIGINT (KeyboardInterrupt: `cvfl-server: interrupted`)
+    code = ("import signal, cvfl.server.cli, cvfl.vehicle.cli; "
+            "print(signal.getsignal(signal.SIGINT) is signal.default_int_handler, signal.getsignal(signal.SIGTERM) == signal.SIG_DFL)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
+    assert done.stdout.split() == ["True", "True"]
 
 
 # --- security ---------------------------------------------------------------------------

@@ -1,5 +1,7 @@
 # The containers' commands, mounted at /opt/cvfl (tests/test_k8s.py runs them). Each ends
-# in `exec`, so the program is the container's PID 1 and gets SIGTERM and SIGHUP itself.
+# in `exec`, so the program is the container's PID 1 and gets the signals itself: SIGHUP
+# (re-read the revocation list) and the preStop hook's SIGINT (stop now). As PID 1, a
+# process gets only the signals it handles: Python handles SIGINT, not SIGTERM.
 apiVersion: v1
 kind: ConfigMap
 metadata:
@@ -18,7 +20,7 @@ data:
       echo "cvfl-server: run $RUN_NAME is complete ($out/summary.json); another RUN_NAME starts a new one"
       case "$WHEN_COMPLETE" in
         exit) exit 0 ;;
-        idle) exec sleep infinity ;;
+        idle) trap 'exit 0' INT TERM; sleep infinity & wait "$!"; exit 0 ;;
         *) echo "cvfl-server: WHEN_COMPLETE must be exit or idle, got '$WHEN_COMPLETE'" >&2; exit 2 ;;
       esac
     fi

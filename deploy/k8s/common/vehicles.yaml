@@ -89,6 +89,10 @@ spec:
             - name: v2v
               containerPort: 50052
               protocol: TCP
+          lifecycle:
+            preStop:  # PID 1 ignores SIGTERM (no handler); SIGINT stops it at once
+              exec:
+                command: [sh, -c, "kill -INT 1"]
           readinessProbe:  # V2V serves once the vehicle has joined the run
             tcpSocket:
               port: v2v

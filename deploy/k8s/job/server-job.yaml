@@ -37,6 +37,10 @@ spec:
             - name: grpc
               containerPort: 50051
               protocol: TCP
+          lifecycle:
+            preStop:  # PID 1 ignores SIGTERM (no handler); SIGINT stops it at once
+              exec:
+                command: [sh, -c, "kill -INT 1"]
           readinessProbe:  # the Service sends vehicles here once the server listens
             tcpSocket:
               port: grpc
