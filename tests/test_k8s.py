@@ -5,7 +5,8 @@ resources and namespace), the pods' scripts run in a shell with stand-in program
 record their argv, and each argv is read by the real ``cvfl-server`` / ``cvfl-vehicle``
 parser (as tests/test_docker_files.py does for compose). A StatefulSet pod's name is run
 through the vehicle's scripts against a real PKI: the ordinal becomes ``--vehicle-id``
-and the certificate the vehicle loads names that vehicle. Where kubectl exists,
+and the certificate the vehicle loads names that vehicle. ``kubernetes-validate``
+checks every object against the Kubernetes schemas, offline. Where kubectl exists,
 ``kubectl kustomize`` must render the same objects and ``kubectl create secret``
 accept the documented commands; where an API server answers too, ``kubectl apply
 --dry-run=client`` must accept the manifests.
@@ -532,6 +533,23 @@ def test_the_kind_cluster_mounts_the_data_set_where_the_pods_read_it():
     assert mount["containerPath"] == str(DEBIAN_FASHION_MNIST_DIR) and mount["readOnly"]
     paths = {v["hostPath"]["path"] for _, _, w in pod_specs() for v in pod_template(w)["spec"]["volumes"] if "hostPath" in v}
     assert paths == {mount["containerPath"]}
+
+
+@pytest.mark.parametrize("version", ["1.25", "latest"])
+def test_every_object_is_valid_against_the_kubernetes_schemas(version):
+    """Strict: a misspelt or misplaced field fails, as `kubectl apply` would refuse it."""
+    kubernetes_validate = pytest.importorskip(
+        "kubernetes_validate", reason="kubernetes-validate checks the objects against Kubernetes' OpenAPI schemas "
+                                      "offline (pip install kubernetes-validate); the tests above check them without it")
+    version = kubernetes_validate.latest_version() if version == "latest" else version
+    objects = [*render(K8S / "service"), server(render(K8S / "job")), *load(K8S / "tools" / "runs-reader.yaml")]
+    assert len(objects) == 9
+    for document in objects:
+        try:
+            kubernetes_validate.validate(document, version, strict=True)
+        except kubernetes_validate.ValidationError as exc:
+            raise AssertionError(f"{document['kind']} {document['metadata']['name']} (Kubernetes {version}): "
+                                 f"{exc.message} at {'.'.join(map(str, exc.path))}") from None
 
 
 # --- kubectl, where it exists -----------------------------------------------------------
