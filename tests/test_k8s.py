@@ -117,6 +117,7 @@ class Pod:
 
     def __init__(self, objects: list[dict], workload: dict, box: dict, tmp: Path, env: dict[str, str] | None = None):
         self.pod, self.box, self.tmp = pod_template(workload), box, tmp
+        self.execed: bool | None = None  # after run(): whether the program replaced the shell (exec)
         self.mounts = mounts(self.pod, box)
         self.paths = {target: tmp / "mnt" / target.strip("/").replace("/", "_") for target in self.mounts}
         for target, path in self.paths.items():
