@@ -21,6 +21,7 @@ import shlex
 import shutil
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -503,7 +504,45 @@ def test_the_documented_pki_commands_make_the_secrets_the_pods_read_and_never_ha
     server_dir.mkdir()
     for name in secrets["cvfl-server-tls"]:
         shutil.copy(pki / name, server_dir / name)
-    assert opt.tls_material(server_dir, None, None, None, None, False, server=True).vehicle_id is None
+    server_tls = opt.tls_material(server_dir, None, None, None, None, False, server=True)
+    assert server_tls.vehicle_id is None
+    # a vehicle's files from its Secret complete mutual TLS with the server, dialled by the name of its --server
+    objects = render(K8S / "job")
+    stateful_set = the(objects, "StatefulSet", "cvfl-vehicle")
+    pod = Pod(objects, stateful_set, container(stateful_set, "vehicle"), tmp_path / "pod", {"POD_NAME": "cvfl-vehicle-3", "POD_IP": "10.0.0.3"})
+    params = parse_cli(pod.run()[1])
+    host = params["server"].rsplit(":", 1)[0]
+    vehicle_tls = opt.tls_material(None, pki / "ca.crt", pki / "vehicle-3.crt", pki / "vehicle-3.key", pki / "crl.pem", False)
+    assert handshake(server_tls, vehicle_tls, host) and not handshake(server_tls, vehicle_tls, "mec.example.org")
+
+
+def handshake(server_tls, client_tls, host_name: str) -> bool:
+    """Return whether a client with ``client_tls`` completes mutual TLS with a server of ``server_tls``, verifying it as ``host_name``."""
+    import threading
+
+    import grpc
+
+    from cvfl.common.tls import bind, open_channel
+
+    mec = grpc.server(ThreadPoolExecutor(max_workers=1))
+    port = bind(mec, "127.0.0.1:0", server_tls)
+    mec.start()
+    channel = open_channel(f"127.0.0.1:{port}", client_tls, [], host_name=host_name)
+    settled, states = threading.Event(), []
+
+    def watch(state):
+        if state in (grpc.ChannelConnectivity.READY, grpc.ChannelConnectivity.TRANSIENT_FAILURE):
+            states.append(state)
+            settled.set()
+
+    channel.subscribe(watch, try_to_connect=True)
+    try:
+        assert settled.wait(timeout=10), "the channel neither connected nor failed"
+        return states[0] == grpc.ChannelConnectivity.READY
+    finally:
+        channel.unsubscribe(watch)
+        channel.close()
+        mec.stop(grace=None)
 
 
 def test_the_kubernetes_page_names_the_files_objects_and_namespace_the_manifests_use():
