@@ -18,7 +18,7 @@ import torch
 from cvfl.common.aggregation import reweighted
 from cvfl.common.attacks import attack_of
 from cvfl.common.config import Config
-from cvfl.rounds.algorithm import Algorithm
+from cvfl.rounds.algorithm import Algorithm, aggregate_cluster
 from cvfl.rounds.messages import Feedback, RoundOutcome, RoundPlan, Upload
 from cvfl.rounds.settlement import member_on_time, settle
 from cvfl.server.runner import RunSetup, build_engine, prepare_run, run_engine
@@ -65,10 +65,12 @@ class LocalFleet:
                 members = self.agents[p.vehicle_id].as_head(on_time, plan.round_index)
                 accepted = [m for m in p.members if m in members]
                 # each update weighted by its vehicle's bounded claim, as the plan says
-                aggregate = self.algorithm.aggregate_head(
-                    [reweighted(update, p.weight)] + [reweighted(members[m], by_id[m].weight) for m in accepted])
+                cluster = aggregate_cluster(self.algorithm, [reweighted(update, p.weight)]
+                                            + [reweighted(members[m], by_id[m].weight) for m in accepted])
+                left_out = tuple(accepted[i - 1] for i in cluster.rejected)
+                kept = tuple(m for m in accepted if m not in left_out)
                 losses = {p.vehicle_id: loss} | {m: trained[m][1] for m in p.members}
-                uploads[p.vehicle_id] = Upload(p.vehicle_id, aggregate, (p.vehicle_id, *accepted), losses)
+                uploads[p.vehicle_id] = Upload(p.vehicle_id, cluster.update, (p.vehicle_id, *kept), losses, left_out)
         return settle(plan, uploads)
 
 

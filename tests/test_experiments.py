@@ -60,8 +60,10 @@ def blobs_experiment(directory: Path, extra: str = "", name: str = "blobs") -> P
 
 
 def test_the_repository_has_one_file_per_result_of_section_v():
-    reproduced = {e.reproduces for e in find_experiments()}
-    assert reproduced == {"Fig. 3", "Fig. 4", "Fig. 5", "Fig. 6", "Tables II and III", "Table IV"}
+    reproduced = [e.reproduces for e in find_experiments()]
+    section_v = {"Fig. 3", "Fig. 4", "Fig. 5", "Fig. 6", "Tables II and III", "Table IV"}
+    assert sorted(r for r in reproduced if r in section_v) == sorted(section_v)  # each once
+    assert {r for r in reproduced if r not in section_v} <= {"not in the paper"}  # the rest say so
 
 
 @pytest.mark.slow

@@ -324,3 +324,33 @@ def test_floor_seconds_raises_short_reports_to_the_floor():
     for values, floor in (([1.0], -1.0), ([1.0], float("nan")), ([float("nan")], 0.5), ([float("inf")], 0.5)):
         with pytest.raises(ValueError):
             floor_seconds(values, floor)
+
+
+def test_anchored_keeps_what_points_like_the_kept_anchor_and_is_not_too_long():
+    own = np.array([1.0, 0.0, 0.0, 0.0], dtype=np.float32)
+    updates = [Update(own, 10),
+               Update(np.array([1.0, 1.0, 0.0, 0.0], np.float32), 20),    # cos 0.71: in
+               Update(np.array([-1.0, 0.2, 0.0, 0.0], np.float32), 10),   # cos < 0: out
+               Update(np.array([2.9, 0.0, 0.0, 0.0], np.float32), 10),    # 2.9 × the anchor's norm: in
+               Update(np.array([3.1, 0.0, 0.0, 0.0], np.float32), 10),    # 3.1 ×: out
+               Update(np.zeros(4, np.float32), 10)]                       # no direction: out
+    result = robust_aggregate("anchored", updates, RobustParams(), keep=frozenset({0}))
+    assert result.accepted == (0, 1, 3)
+    np.testing.assert_allclose(result.update.delta, fedavg([updates[i] for i in (0, 1, 3)]).delta)  # eq. 1
+    assert result.update.num_samples == 40
+    np.testing.assert_allclose(result.scores[:4], [0.0, 1 - 1 / math.sqrt(2), 1 + 1 / math.sqrt(1.04), 0.0], atol=1e-6)
+    stricter = robust_aggregate("anchored", updates, RobustParams(min_cosine=0.8, norm_ratio=10.0), keep=frozenset({0}))
+    assert stricter.accepted == (0, 3, 4)
+
+
+def test_anchored_without_a_kept_input_anchors_on_the_median():
+    honest = [Update(np.array([1.0, 0.1 * i, 0.0], np.float32), 10) for i in range(3)]
+    flipped = Update(np.array([-10.0, 0.0, 0.0], np.float32), 10)
+    result = robust_aggregate("anchored", [*honest, flipped], RobustParams())
+    assert result.accepted == (0, 1, 2)
+    # the coordinate-wise median is (1, 0.05, 0): the flipped update's cosine to it is −1 / √1.0025
+    assert result.scores[3] == pytest.approx(1 + 1 / math.sqrt(1.0025), abs=1e-6)
+    with pytest.raises(ValueError, match="min_cosine"):
+        RobustParams(min_cosine=1.5)
+    with pytest.raises(ValueError, match="keep names"):
+        robust_aggregate("anchored", honest, keep=frozenset({5}))

@@ -36,8 +36,50 @@ def test_a_median_mec_ignores_one_huge_update_of_three():
 
 def test_the_head_rule_is_the_configured_one():
     updates = [Update(np.full(4, x, np.float32), 10) for x in (1.0, 2.0, 100.0)]
-    np.testing.assert_allclose(head_aggregate(blobs_config(), updates).delta, np.full(4, 103 / 3), rtol=1e-6)
-    np.testing.assert_allclose(head_aggregate(blobs_config("aggregation.head=median"), updates).delta, np.full(4, 2.0))
+    np.testing.assert_allclose(head_aggregate(blobs_config(), updates).update.delta, np.full(4, 103 / 3), rtol=1e-6)
+    np.testing.assert_allclose(head_aggregate(blobs_config("aggregation.head=median"), updates).update.delta,
+                               np.full(4, 2.0))
+
+
+def test_a_head_names_the_members_its_rule_left_out_and_never_itself():
+    rng = np.random.default_rng(0)
+    honest = rng.normal(size=32).astype(np.float32)
+    near = (honest + 0.05 * rng.normal(size=32)).astype(np.float32)
+    flipped = Update(-honest, 10)
+    config = blobs_config("aggregation.head=flame")
+    member_flips = head_aggregate(config, [Update(honest, 10), Update(near, 10), flipped])
+    assert member_flips.rejected == (2,)  # the sign-flipped member, by position
+    np.testing.assert_allclose(member_flips.update.delta, (honest + near) / 2, atol=0.02)  # clipped to the median norm
+    # a head whose own update is the odd one out keeps it: the MEC judges the head
+    head_flips = head_aggregate(config, [flipped, Update(honest, 10), Update(near, 10)])
+    assert head_flips.rejected == ()
+    krum = head_aggregate(blobs_config("aggregation.head=krum", "aggregation.tolerated=1"),
+                          [flipped, Update(honest, 10), Update(near, 10)])
+    assert krum.rejected == ()  # krum would drop the head's own; it keeps it and all it may keep
+    assert head_aggregate(blobs_config(), [flipped, Update(honest, 10), Update(near, 10)]).rejected == ()  # fedavg
+    nan = Update(np.full(32, np.nan, np.float32), 10)
+    assert head_aggregate(config, [Update(honest, 10), nan, Update(near, 10)]).rejected == (1,)
+
+
+def test_a_plug_in_head_that_returns_a_bare_update_leaves_out_no_one():
+    from cvfl.rounds.algorithm import aggregate_cluster
+    from cvfl.rounds.messages import ClusterAggregate
+
+    class Bare:
+        name = "bare"
+
+        def aggregate_head(self, updates):
+            return updates[0]
+
+    class Liar(Bare):
+        def aggregate_head(self, updates):
+            return ClusterAggregate(updates[0], (0,))  # its own position: not a member
+
+    updates = [Update(np.ones(4, np.float32), 10), Update(np.zeros(4, np.float32), 10)]
+    assert aggregate_cluster(Bare(), updates) == ClusterAggregate(updates[0])
+    import pytest
+    with pytest.raises(ValueError, match="left out positions"):
+        aggregate_cluster(Liar(), updates)
 
 
 def test_an_update_that_is_not_finite_enters_no_aggregate():
@@ -50,7 +92,7 @@ def test_an_update_that_is_not_finite_enters_no_aggregate():
     assert mec_apply(blobs_config(), versions, [bad]) == ((versions[0],), (1,))
     nan = Update(np.full(4, np.nan, np.float32), 10)
     one = Update(np.ones(4, np.float32), 10)
-    np.testing.assert_array_equal(head_aggregate(blobs_config(), [one, nan]).delta, one.delta)
+    np.testing.assert_array_equal(head_aggregate(blobs_config(), [one, nan]).update.delta, one.delta)
 
 
 def test_detection_is_scored_against_the_emulated_truth():
@@ -62,6 +104,20 @@ def test_detection_is_scored_against_the_emulated_truth():
     assert detection(history, frozenset()) == {"detection_precision": 0.0, "detection_recall": None}
     assert detection([{"uploads": [[1, [1]]], "rejected_ids": []}], frozenset()) == {
         "detection_precision": None, "detection_recall": None}
+
+
+def test_detection_counts_the_heads_verdicts_and_for_claim_attacks_the_capped_claims():
+    from cvfl.server.runner import detection
+
+    # head 0 left out member 1 (malicious) and member 2 (honest); its upload then carries no poison
+    history = [{"uploads": [[0, [0, 3]], [4, [4, 5]]], "rejected_ids": [4], "head_rejected_ids": [1, 2],
+                "capped_ids": []}]
+    assert detection(history, frozenset({1, 5})) == {"detection_precision": 2 / 3, "detection_recall": 1.0}
+    # sample inflation poisons claims: every round each attacker's report counts, caught when capped
+    claims = [{"uploads": [[0, [0, 1]]], "rejected_ids": [], "capped_ids": [1]},
+              {"uploads": [[0, [0, 1]]], "rejected_ids": [], "capped_ids": [1, 2]}]
+    assert detection(claims, frozenset({1, 3}), "sample-inflation") == {
+        "detection_precision": 2 / 3, "detection_recall": 0.5}
 
 
 def test_krum_at_the_mec_names_scaling_attackers_in_a_run():

@@ -174,12 +174,14 @@ class AttackConfig:
 class AggregationConfig:
     """The aggregation rule of each tier and its parameters (cvfl.common.robust)."""
 
-    mec: str = "fedavg"  # fedavg | median | trimmed-mean | krum | norm-clip | flame
+    mec: str = "fedavg"  # fedavg | median | trimmed-mean | krum | norm-clip | flame | anchored
     head: str = "fedavg"
     trim_ratio: float = 0.2  # trimmed-mean: the share cut at each end, per coordinate
     tolerated: int = 1  # krum: attackers tolerated, f
     clip_multiple: float = 1.0  # norm-clip, flame: the norm bound as a multiple of the median norm
     noise: float = 0.0  # flame at the MEC: Gaussian noise of std noise × the norm bound, seeded per round
+    min_cosine: float = 0.0  # anchored: the least cosine of an accepted update to the anchor (a head: its own)
+    norm_ratio: float = 3.0  # anchored: the largest norm of an accepted update, as a multiple of the anchor's
     # a sample claim enters the weights as at most claim_cap × the round's median claim (0: unbounded)
     claim_cap: float = 3.0
     # a batch time enters the schedule as at least batch_floor × the round's median (0: no floor)
@@ -372,6 +374,10 @@ def validate(config: Config) -> Config:
                               f"0..{config.run.vehicles - 1}")
     if config.aggregation.trim_ratio >= 0.5:
         raise ConfigError(f"aggregation.trim_ratio = {config.aggregation.trim_ratio} must be < 0.5 (it is cut at each end)")
+    if not -1 <= config.aggregation.min_cosine <= 1:
+        raise ConfigError(f"aggregation.min_cosine = {config.aggregation.min_cosine} must be in [-1, 1] (a cosine)")
+    if not config.aggregation.norm_ratio > 0:
+        raise ConfigError(f"aggregation.norm_ratio = {config.aggregation.norm_ratio} must be > 0")
     if config.data.min_shards > config.data.max_shards:
         raise ConfigError(
             f"data.min_shards = {config.data.min_shards} exceeds data.max_shards = {config.data.max_shards}"

@@ -18,6 +18,12 @@ more suspicious):
   USENIX Security 2022): HDBSCAN on cosine distances keeps the majority cluster, whose
   members are clipped, averaged and noised; score = cosine distance to that cluster's
   medoid. It rejects by direction: a scaled copy of an honest update is kept and clipped.
+- ``anchored``: the inputs are judged against an anchor: the mean of those in ``keep``
+  (at a cluster-head: its own update, the one it knows to be honest), else their
+  coordinate-wise median. An input is accepted when its cosine to the anchor is at least
+  ``min_cosine`` and its norm at most ``norm_ratio`` × the anchor's norm (without a kept
+  input: the median norm); the accepted are averaged as in eq. 1. Score = cosine
+  distance to the anchor. A zero update (a free rider's) has no direction: rejected.
 
 :func:`bound_claims` and :func:`floor_seconds` bound what a vehicle reports about
 itself (its sample count, which is its FedAvg weight, and its compute time).
@@ -46,6 +52,8 @@ class RobustParams:
     tolerated: int = 1  # krum: f, attackers tolerated; multi-Krum keeps n - f
     clip_multiple: float = 1.0  # norm-clip, flame: norm bound = multiple × median norm
     noise: float = 0.0  # flame: noise std = noise × norm bound (FLAME's λ), 0 for none
+    min_cosine: float = 0.0  # anchored: the least cosine to the anchor, in [-1, 1]
+    norm_ratio: float = 3.0  # anchored: the largest norm, as a multiple of the anchor's
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.trim_ratio < 0.5:
@@ -56,6 +64,10 @@ class RobustParams:
             raise ValueError(f"clip_multiple must be finite and > 0, got {self.clip_multiple}")
         if not self.noise >= 0.0 or not math.isfinite(self.noise):
             raise ValueError(f"noise must be finite and >= 0, got {self.noise}")
+        if not -1.0 <= self.min_cosine <= 1.0:
+            raise ValueError(f"min_cosine must be in [-1, 1], got {self.min_cosine}")
+        if not self.norm_ratio > 0.0 or not math.isfinite(self.norm_ratio):
+            raise ValueError(f"norm_ratio must be finite and > 0, got {self.norm_ratio}")
 
 
 @dataclass(frozen=True)
@@ -72,10 +84,13 @@ def robust_aggregate(
     updates: Sequence[Update],
     params: RobustParams = RobustParams(),
     rng: np.random.Generator | None = None,
+    keep: frozenset[int] = frozenset(),
 ) -> RobustResult:
     """Return the aggregate of ``updates`` under ``rule`` (one of :data:`RULES`).
 
-    A single update is returned as it is (accepted, score 0, no noise). Float64
+    The inputs at the indices in ``keep`` are accepted whatever the rule's verdict (a
+    cluster-head keeps its own update; the MEC judges it). A single update is
+    returned as it is (accepted, score 0, no noise). Float64
     accumulation, float32 result. ``rng`` is needed only by ``flame`` with ``noise > 0``.
     Raises ValueError on an unknown rule, an empty list, mixed model versions or shapes,
     non-finite values, or ``flame`` with noise and no ``rng``.
@@ -86,6 +101,8 @@ def robust_aggregate(
         raise ValueError(f"flame with noise={params.noise} needs an rng")
     deltas = _stack(updates)
     n = len(updates)
+    if not set(keep) <= set(range(n)):
+        raise ValueError(f"keep names inputs {sorted(set(keep) - set(range(n)))} of {n}")
     if n == 1:
         return RobustResult(updates[0], (0,), np.zeros(1))
     everyone = tuple(range(n))
@@ -93,7 +110,7 @@ def robust_aggregate(
     if rule == "fedavg":
         return RobustResult(fedavg(updates), everyone, np.zeros(n))
     if rule == "krum":
-        return _krum(updates, deltas, params.tolerated)
+        return _krum(updates, deltas, params.tolerated, keep)
     if rule == "median":
         center = np.median(deltas, axis=0)
     elif rule == "trimmed-mean":
@@ -103,13 +120,15 @@ def robust_aggregate(
         scores = np.linalg.norm(deltas - center, axis=1)
         return RobustResult(_update(center, total, updates), everyone, scores)
     norms = np.linalg.norm(deltas, axis=1)
+    if rule == "anchored":
+        return _anchored(updates, deltas, norms, params, keep)
     if rule == "norm-clip":
         median_norm = float(np.median(norms))
         with np.errstate(divide="ignore", invalid="ignore"):
             scores = np.where(norms > 0, norms / median_norm, 0.0)
         mean = _weighted_mean(updates, deltas, _clip_scale(norms, params.clip_multiple * median_norm), everyone)
         return RobustResult(_update(mean, total, updates), everyone, scores)
-    return _flame(updates, deltas, norms, params, rng)
+    return _flame(updates, deltas, norms, params, rng, keep)
 
 
 def bound_claims(claims: Sequence[int], cap_multiple: float) -> np.ndarray:
@@ -170,8 +189,8 @@ def _weighted_mean(updates: Sequence[Update], deltas: np.ndarray, scale: np.ndar
     return (samples / samples.sum() * scale[idx]) @ deltas[idx]
 
 
-def _krum(updates: Sequence[Update], deltas: np.ndarray, tolerated: int) -> RobustResult:
-    """Return multi-Krum: the FedAvg of the n − f updates of lowest Krum score.
+def _krum(updates: Sequence[Update], deltas: np.ndarray, tolerated: int, keep: frozenset[int]) -> RobustResult:
+    """Return multi-Krum: the FedAvg of the n − f updates of lowest Krum score (and of those in ``keep``).
 
     Krum's guarantee needs n > 2f + 2; below it the rule degrades rather than fails,
     scoring over max(1, n − f − 2) neighbours and keeping max(1, n − f) updates.
@@ -182,7 +201,27 @@ def _krum(updates: Sequence[Update], deltas: np.ndarray, tolerated: int) -> Robu
     squared = squareform(pdist(deltas, "sqeuclidean"))
     np.fill_diagonal(squared, np.inf)  # an update is not its own neighbour
     scores = np.sort(squared, axis=1)[:, :neighbours].sum(axis=1)  # Krum score, Blanchard et al. §4
-    accepted = tuple(sorted(int(i) for i in np.argsort(scores, kind="stable")[:kept]))
+    accepted = tuple(sorted({int(i) for i in np.argsort(scores, kind="stable")[:kept]} | keep))
+    return RobustResult(fedavg([updates[i] for i in accepted]), accepted, scores)
+
+
+def _anchored(updates: Sequence[Update], deltas: np.ndarray, norms: np.ndarray, params: RobustParams,
+              keep: frozenset[int]) -> RobustResult:
+    """Return the FedAvg of the inputs close enough in direction and norm to the anchor (see the module doc)."""
+    if keep:
+        anchor = deltas[sorted(keep)].mean(axis=0)
+        anchor_norm = float(np.linalg.norm(anchor))
+    else:
+        anchor = np.median(deltas, axis=0)
+        anchor_norm = float(np.median(norms))
+    length = float(np.linalg.norm(anchor))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cosine = np.where((norms > 0) & (length > 0), deltas @ anchor / (norms * length), -np.inf)
+    fits = (cosine >= params.min_cosine) & (norms <= params.norm_ratio * anchor_norm)
+    accepted = tuple(sorted({int(i) for i in np.flatnonzero(fits)} | keep))
+    if not accepted:  # nothing resembles the anchor (e.g. a zero median): no update to trust over the rest
+        accepted = tuple(range(len(updates)))
+    scores = np.clip(1.0 - np.where(np.isfinite(cosine), cosine, 0.0), 0.0, 2.0)
     return RobustResult(fedavg([updates[i] for i in accepted]), accepted, scores)
 
 
@@ -197,7 +236,7 @@ def _cosine_distances(deltas: np.ndarray, norms: np.ndarray) -> np.ndarray:
 
 
 def _flame(updates: Sequence[Update], deltas: np.ndarray, norms: np.ndarray,
-           params: RobustParams, rng: np.random.Generator | None) -> RobustResult:
+           params: RobustParams, rng: np.random.Generator | None, keep: frozenset[int]) -> RobustResult:
     """Return FLAME: majority cluster by HDBSCAN on cosine distances, clipped, averaged, noised."""
     from sklearn.cluster import HDBSCAN  # scikit-learn >= 1.3; imported here so other rules need none
 
@@ -207,10 +246,11 @@ def _flame(updates: Sequence[Update], deltas: np.ndarray, norms: np.ndarray,
                      allow_single_cluster=True, copy=True).fit(distances).labels_
     if (labels >= 0).any():
         # min_cluster_size > n/2 leaves at most one cluster; bincount's argmax takes the largest anyway
-        accepted = tuple(int(i) for i in np.flatnonzero(labels == np.bincount(labels[labels >= 0]).argmax()))
+        majority = tuple(int(i) for i in np.flatnonzero(labels == np.bincount(labels[labels >= 0]).argmax()))
     else:
-        accepted = tuple(range(n))  # all noise: no majority to trust over the rest
-    members = np.asarray(accepted)
+        majority = tuple(range(n))  # all noise: no majority to trust over the rest
+    members = np.asarray(majority)
+    accepted = tuple(sorted(set(majority) | keep))
     medoid = members[distances[np.ix_(members, members)].sum(axis=1).argmin()]
     bound = params.clip_multiple * float(np.median(norms[members]))
     mean = _weighted_mean(updates, deltas, _clip_scale(norms, bound), accepted)

@@ -11,6 +11,10 @@ Built in: ``cvfl`` (:mod:`cvfl.server.algorithms.cvfl`, the paper) and
 ``vanilla`` (:mod:`cvfl.server.algorithms.vanilla`, the baseline). Anything else
 in ``run.algorithm`` is an import path to a factory ``make(config) -> Algorithm``
 (see ``examples/random_heads.py`` and ``docs/algorithms.md``).
+
+A cluster-head's ``aggregate_head`` returns its upload's ``Update``, or a
+:class:`~cvfl.rounds.messages.ClusterAggregate` that also names the members whose
+updates it left out, which the head reports to the MEC (:func:`aggregate_cluster`).
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ from cvfl.common.config import Config
 from cvfl.common.errors import ConfigError
 from cvfl.common.plugins import import_object
 from cvfl.common.world import RoundState
-from cvfl.rounds.messages import Feedback, PlanInfo, RoundOutcome, RoundPlan
+from cvfl.rounds.messages import ClusterAggregate, Feedback, PlanInfo, RoundOutcome, RoundPlan
 
 BUILT_IN = {
     "cvfl": "cvfl.server.algorithms.cvfl:Cvfl",
@@ -76,14 +80,28 @@ class Algorithm(Protocol):
     def plan(self, state: AlgorithmState, context: RoundContext) -> tuple[RoundPlan, PlanInfo]:
         """Return every available vehicle's plan for this round and what the planning cost."""
 
-    def aggregate_head(self, updates: Sequence[Update]) -> Update:
-        """Return a cluster-head's upload from its own update (first) and its accepted members'."""
+    def aggregate_head(self, updates: Sequence[Update]) -> Update | ClusterAggregate:
+        """Return a cluster-head's upload from its own update (first) and its accepted members', and
+        optionally (as a ClusterAggregate) which of the members' updates it left out."""
 
     def aggregate(self, state: AlgorithmState, info: PlanInfo, outcome: RoundOutcome) -> AlgorithmState:
         """Return the state after the MEC aggregated what the round delivered."""
 
     def observe(self, state: AlgorithmState, local_accuracy_mean: float) -> AlgorithmState:
         """Return the state after seeing the round's mean local accuracy (e.g. a clustering trigger)."""
+
+
+def aggregate_cluster(algorithm: Algorithm, updates: Sequence[Update]) -> ClusterAggregate:
+    """Return ``algorithm``'s cluster-head aggregate of its own update (first) and its members' updates,
+    with the positions (1 on) of those it left out; an ``aggregate_head`` that returns a bare
+    ``Update`` leaves out no one."""
+    result = algorithm.aggregate_head(updates)
+    if isinstance(result, ClusterAggregate):
+        if not set(result.rejected) <= set(range(1, len(updates))):
+            raise ValueError(f"{algorithm.name}.aggregate_head left out positions {list(result.rejected)} "
+                             f"of {len(updates)} updates (1 on: the members')")
+        return result
+    return ClusterAggregate(result)
 
 
 def load_algorithm(config: Config) -> Algorithm:

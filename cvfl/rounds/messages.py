@@ -88,6 +88,16 @@ class Upload:
     update: Update
     contributors: tuple[int, ...]
     losses: dict[int, float] = field(default_factory=dict)
+    rejected_members: tuple[int, ...] = ()  # a head's members whose updates its aggregation rule left out
+
+
+@dataclass(frozen=True)
+class ClusterAggregate:
+    """A cluster-head's aggregate (first tier), and the positions in its input list (1 on: its
+    members' updates) of the updates its aggregation rule left out."""
+
+    update: Update
+    rejected: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -97,6 +107,7 @@ class Received:
     sender_id: int
     update: Update
     contributors: tuple[int, ...]
+    rejected_members: tuple[int, ...] = ()  # members its head's rule left out (they reached the head in time)
 
 
 @dataclass

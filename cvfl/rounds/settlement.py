@@ -30,16 +30,17 @@ def settle(plan: RoundPlan, uploads: Mapping[int, Upload]) -> RoundOutcome:
 
     An upload is received iff its sender was planned to upload and its planned
     arrival meets its deadline; every planned vehicle whose training is carried
-    by no received upload is lost. ``train_loss`` holds the losses every upload
+    by no received upload, and that no received head left out by its rule, is lost. ``train_loss`` holds the losses every upload
     reported (a refused upload's too: its sender trained), for planned vehicles only.
     """
     planned = plan.by_id()
     received = [
-        Received(p.vehicle_id, _weighted(uploads[p.vehicle_id], planned), uploads[p.vehicle_id].contributors)
+        Received(p.vehicle_id, _weighted(u, planned), u.contributors, u.rejected_members)
         for p in uploaders(plan)
-        if p.vehicle_id in uploads and on_time(p.arrival_s, p.deadline_s)
+        if (u := uploads.get(p.vehicle_id)) is not None and on_time(p.arrival_s, p.deadline_s)
     ]
-    delivered = {c for r in received for c in r.contributors}
+    # a member its head's rule left out is rejected, not lost: its update reached its head in time
+    delivered = {c for r in received for c in (*r.contributors, *r.rejected_members)}
     losses = {k: loss for u in uploads.values() for k, loss in u.losses.items() if k in planned}
     return RoundOutcome(
         received=received,

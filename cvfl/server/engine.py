@@ -197,7 +197,10 @@ class RoundEngine:
             "n_attackers_participating": len(self._attackers & {c for r in outcome.received for c in r.contributors}),
             # senders whose update the MEC's aggregation rule left out (aggregation.mec; none with fedavg)
             "rejected_ids": list(getattr(self.state.algorithm, "rejected", ())),
-            "n_rejected": len(getattr(self.state.algorithm, "rejected", ())),
+            # members whose update their head's rule left out (aggregation.head), as the heads reported
+            "head_rejected_ids": sorted(k for r in outcome.received for k in r.rejected_members),
+            "n_rejected": len(getattr(self.state.algorithm, "rejected", ()))
+                          + sum(len(r.rejected_members) for r in outcome.received),
             "rb_used": plan.resource_blocks_used,
             "matching_objective": info.matching_objective,
             "test_accuracy": float(self.test_accuracy(self.state.versions, preferred)),

@@ -125,22 +125,35 @@ def summarize(history: Sequence[dict], wall_seconds: float, vehicles_joined: int
     }
 
 
-def detection(history: Sequence[dict], attackers: frozenset[int]) -> dict:
-    """Return the precision and recall of the MEC's rejections against the emulated truth.
+def detection(history: Sequence[dict], attackers: frozenset[int], kind: str = "scale") -> dict:
+    """Return the precision and recall of the defences' verdicts against the emulated truth.
 
-    An upload is poisoned when a malicious vehicle contributed to it (its own, or its
-    head's aggregate); precision is None without rejections, recall None without poison.
+    A verdict is a rejection at either tier or a capped claim. What can be poisoned
+    depends on the attack ``kind``: with ``sample-inflation`` it is the claims (each
+    malicious vehicle's Step 1 report, every round: caught when capped); with any other
+    kind, the updates: an upload to the MEC carrying a malicious contribution (caught
+    when the MEC rejects its sender), and a malicious member's update at an honest or
+    malicious head (caught when the head's rule leaves it out). Precision is None
+    without verdicts, recall None without poison.
     """
-    hits = rejected_total = poisoned_total = 0
+    claims = kind == "sample-inflation"
+    hits = verdicts = poisoned = 0
     for m in history:
-        rejected = set(m.get("rejected_ids", ()))
+        rejected, left_out = set(m.get("rejected_ids", ())), set(m.get("head_rejected_ids", ()))
+        capped = set(m.get("capped_ids", ()))
+        verdicts += len(rejected) + len(left_out) + len(capped)
+        if claims:
+            hits += len(capped & attackers)
+            poisoned += len(attackers)
+            continue
         for sender, contributors in m["uploads"]:
-            poisoned = bool(attackers & set(contributors))
-            hits += poisoned and sender in rejected
-            poisoned_total += poisoned
-        rejected_total += len(rejected)
-    return {"detection_precision": hits / rejected_total if rejected_total else None,
-            "detection_recall": hits / poisoned_total if poisoned_total else None}
+            bad = bool(attackers & set(contributors))
+            hits += bad and sender in rejected
+            poisoned += bad
+        hits += len(left_out & attackers)
+        poisoned += len(left_out & attackers)
+    return {"detection_precision": hits / verdicts if verdicts else None,
+            "detection_recall": hits / poisoned if poisoned else None}
 
 
 def run_engine(
@@ -178,7 +191,7 @@ def run_engine(
         joined = config.run.vehicles if vehicles_joined is None else vehicles_joined
         attackers = run_attackers(config)
         summary = summarize(history, time.perf_counter() - started, joined, config.run.vehicles) | detection(
-            history, attackers) | {
+            history, attackers, config.attack.kind) | {
             "vehicles_lost": int(vehicles_lost()) if vehicles_lost is not None else 0,
             "resumed_from_round": first_round - 1,
             "status": status,

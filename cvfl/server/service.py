@@ -242,8 +242,12 @@ class RemoteFleet:
             if header.model_version != plan.model_version:
                 raise Rejected(grpc.StatusCode.INVALID_ARGUMENT,
                                f"vehicle {sender} was planned to train model version {plan.model_version}, sent {header.model_version}")
-            contributors = tuple(header.contributors)
+            contributors, rejected_members = tuple(header.contributors), tuple(header.rejected_members)
             self._check_contributors(plan, contributors, header.num_samples)
+            if len(set(rejected_members)) != len(rejected_members) \
+                    or not set(rejected_members) <= set(plan.members) - set(contributors):
+                raise Rejected(grpc.StatusCode.INVALID_ARGUMENT,
+                               "rejected_members must name planned members that are not contributors, each once")
             losses = reported_losses(header)
             if not set(losses) <= {sender, *plan.members}:
                 raise Rejected(grpc.StatusCode.INVALID_ARGUMENT,
@@ -254,7 +258,7 @@ class RemoteFleet:
                 raise Rejected(grpc.StatusCode.ALREADY_EXISTS, f"vehicle {sender} already uploaded in round {header.round}")
             # kept even when late: settle() refuses it, and its losses still count (its vehicles trained)
             self.uploads[sender] = Upload(sender, Update(delta, int(header.num_samples), plan.model_version),
-                                          contributors, losses)
+                                          contributors, losses, rejected_members)
             self._cond.notify_all()
             if not on_time(plan.arrival_s, plan.deadline_s):
                 raise Rejected(grpc.StatusCode.DEADLINE_EXCEEDED,

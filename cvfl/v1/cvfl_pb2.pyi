@@ -158,7 +158,7 @@ class Ack(_message.Message):
     def __init__(self, detail: _Optional[str] = ..., protocol_version: _Optional[int] = ...) -> None: ...
 
 class UpdateHeader(_message.Message):
-    __slots__ = ("protocol_version", "vehicle_id", "round", "model_version", "num_samples", "contributors", "train_loss", "tensor", "member_losses_ids", "member_losses")
+    __slots__ = ("protocol_version", "vehicle_id", "round", "model_version", "num_samples", "contributors", "train_loss", "tensor", "member_losses_ids", "member_losses", "rejected_members")
     PROTOCOL_VERSION_FIELD_NUMBER: _ClassVar[int]
     VEHICLE_ID_FIELD_NUMBER: _ClassVar[int]
     ROUND_FIELD_NUMBER: _ClassVar[int]
@@ -169,6 +169,7 @@ class UpdateHeader(_message.Message):
     TENSOR_FIELD_NUMBER: _ClassVar[int]
     MEMBER_LOSSES_IDS_FIELD_NUMBER: _ClassVar[int]
     MEMBER_LOSSES_FIELD_NUMBER: _ClassVar[int]
+    REJECTED_MEMBERS_FIELD_NUMBER: _ClassVar[int]
     protocol_version: int
     vehicle_id: int
     round: int
@@ -179,7 +180,8 @@ class UpdateHeader(_message.Message):
     tensor: TensorHeader
     member_losses_ids: _containers.RepeatedScalarFieldContainer[int]
     member_losses: _containers.RepeatedScalarFieldContainer[float]
-    def __init__(self, protocol_version: _Optional[int] = ..., vehicle_id: _Optional[int] = ..., round: _Optional[int] = ..., model_version: _Optional[int] = ..., num_samples: _Optional[int] = ..., contributors: _Optional[_Iterable[int]] = ..., train_loss: _Optional[float] = ..., tensor: _Optional[_Union[TensorHeader, _Mapping]] = ..., member_losses_ids: _Optional[_Iterable[int]] = ..., member_losses: _Optional[_Iterable[float]] = ...) -> None: ...
+    rejected_members: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, protocol_version: _Optional[int] = ..., vehicle_id: _Optional[int] = ..., round: _Optional[int] = ..., model_version: _Optional[int] = ..., num_samples: _Optional[int] = ..., contributors: _Optional[_Iterable[int]] = ..., train_loss: _Optional[float] = ..., tensor: _Optional[_Union[TensorHeader, _Mapping]] = ..., member_losses_ids: _Optional[_Iterable[int]] = ..., member_losses: _Optional[_Iterable[float]] = ..., rejected_members: _Optional[_Iterable[int]] = ...) -> None: ...
 
 class UpdateChunk(_message.Message):
     __slots__ = ("header", "data")

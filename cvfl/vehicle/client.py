@@ -28,7 +28,7 @@ from cvfl.common.guard import Gate
 from cvfl.common.pki import vehicle_host_name
 from cvfl.common.tls import Tls, bind, open_channel
 from cvfl.common.wire import PROTOCOL_VERSION, channel_options, check_reply, read_tensor, server_options, update_chunks
-from cvfl.rounds.algorithm import load_algorithm
+from cvfl.rounds.algorithm import aggregate_cluster, load_algorithm
 from cvfl.v1 import cvfl_pb2 as pb
 from cvfl.v1 import cvfl_pb2_grpc as rpc
 from cvfl.vehicle.agent import VehicleAgent
@@ -254,13 +254,17 @@ class VehicleSession:
             accepted = self.agent.as_head(accepted, round_index)
             members = sorted(accepted)
             weight = {slot.vehicle_id: slot.weight for slot in plan.members}  # bounded claims, as the MEC planned
+            cluster = aggregate_cluster(self.algorithm, [reweighted(update, plan.weight)]
+                                        + [reweighted(accepted[m], weight[m]) for m in members])
+            left_out = [members[i - 1] for i in cluster.rejected]
+            kept = [m for m in members if m not in left_out]
             # the header states the claims (the MEC checks them); the aggregate weighs the bounded ones
-            header.num_samples = update.num_samples + sum(accepted[m].num_samples for m in members)
-            update = self.algorithm.aggregate_head(
-                [reweighted(update, plan.weight)] + [reweighted(accepted[m], weight[m]) for m in members])
+            header.num_samples = update.num_samples + sum(accepted[m].num_samples for m in kept)
+            update = cluster.update
             header.member_losses_ids.extend(sorted(losses))  # refused members trained too: train_loss counts them
             header.member_losses.extend(losses[m] for m in sorted(losses))
-            header.contributors.extend([self.vehicle_id, *members])
+            header.contributors.extend([self.vehicle_id, *kept])
+            header.rejected_members.extend(left_out)
         else:
             header.contributors.append(self.vehicle_id)
         self._wait_emulated(start, plan.arrival_s)

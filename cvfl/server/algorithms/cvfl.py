@@ -23,7 +23,7 @@ from cvfl.common.config import Config
 from cvfl.common.diversity import diversity_index
 from cvfl.common.seeding import rng
 from cvfl.rounds.algorithm import AlgorithmState, RoundContext
-from cvfl.rounds.messages import PlanInfo, RoundOutcome, RoundPlan, VehiclePlan
+from cvfl.rounds.messages import ClusterAggregate, PlanInfo, RoundOutcome, RoundPlan, VehiclePlan
 from cvfl.rounds.timeline import slotted_direct_uploads, transfer_s
 from cvfl.server import clustering, matching, scheduling
 from cvfl.server.algorithms.tiers import head_aggregate, mec_apply
@@ -198,7 +198,7 @@ class Cvfl:
 
     # -- aggregation --------------------------------------------------------------
 
-    def aggregate_head(self, updates: Sequence[Update]) -> Update:
+    def aggregate_head(self, updates: Sequence[Update]) -> ClusterAggregate:
         return head_aggregate(self.config, updates)  # eq. 1 (fedavg), first tier, or the configured robust rule
 
     def aggregate(self, state: CvflState, info: PlanInfo, outcome: RoundOutcome) -> CvflState:
@@ -230,10 +230,17 @@ class Cvfl:
         return frozenset(k for k, n in enumerate(state.rejection_streaks) if rounds and n >= rounds)
 
     def _streaks(self, state: CvflState, outcome: RoundOutcome, rejected: Sequence[int]) -> tuple[int, ...]:
-        """Return each vehicle's rejection streak after this round: +1 if rejected, 0 if accepted, else kept."""
+        """Return each vehicle's rejection streak after this round: +1 if rejected (by the MEC, or by its
+        head's rule), 0 if its update entered an aggregate the MEC accepted, else kept."""
         streaks = list(state.rejection_streaks or (0,) * self.config.run.vehicles)
         for r in outcome.received:
-            streaks[r.sender_id] = streaks[r.sender_id] + 1 if r.sender_id in rejected else 0
+            for k in r.rejected_members:
+                streaks[k] += 1
+            if r.sender_id in rejected:
+                streaks[r.sender_id] += 1
+                continue
+            for k in r.contributors:
+                streaks[k] = 0
         return tuple(streaks)
 
     def observe(self, state: CvflState, local_accuracy_mean: float) -> CvflState:

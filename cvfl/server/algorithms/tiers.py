@@ -17,22 +17,26 @@ from cvfl.common.aggregation import Update
 from cvfl.common.config import Config
 from cvfl.common.robust import RobustParams, robust_aggregate
 from cvfl.common.seeding import rng
-from cvfl.rounds.messages import Received
+from cvfl.rounds.messages import ClusterAggregate, Received
 
 
 def robust_params(config: Config, noise: bool = False) -> RobustParams:
     """Return the rule parameters of ``config``; FLAME's noise only where asked (the MEC: it is seeded per round)."""
     a = config.aggregation
     return RobustParams(trim_ratio=a.trim_ratio, tolerated=a.tolerated, clip_multiple=a.clip_multiple,
-                        noise=a.noise if noise else 0.0)
+                        noise=a.noise if noise else 0.0, min_cosine=a.min_cosine, norm_ratio=a.norm_ratio)
 
 
-def head_aggregate(config: Config, updates: Sequence[Update]) -> Update:
-    """Return a cluster-head's aggregate of its own and its members' updates (first tier)."""
-    finite = [u for u in updates if np.isfinite(u.delta).all()]
-    if not finite:
-        return updates[0]  # its own, as it is: the MEC refuses it
-    return robust_aggregate(config.aggregation.head, finite, robust_params(config)).update
+def head_aggregate(config: Config, updates: Sequence[Update]) -> ClusterAggregate:
+    """Return a cluster-head's aggregate of its own update (first) and its members' (first tier), and the
+    positions of the members' updates the rule left out. The head keeps its own: the MEC judges it."""
+    if not np.isfinite(updates[0].delta).all():
+        return ClusterAggregate(updates[0], ())  # its own, as it is: the MEC refuses it
+    finite = [i for i, u in enumerate(updates) if np.isfinite(u.delta).all()]
+    outcome = robust_aggregate(config.aggregation.head, [updates[i] for i in finite], robust_params(config),
+                               keep=frozenset({0}))
+    kept = {finite[i] for i in outcome.accepted}
+    return ClusterAggregate(outcome.update, tuple(i for i in range(1, len(updates)) if i not in kept))
 
 
 def mec_apply(config: Config, versions: Sequence[np.ndarray], received: Sequence[Received],

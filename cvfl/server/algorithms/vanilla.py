@@ -17,7 +17,7 @@ from cvfl.common.aggregation import Update
 from cvfl.common.config import Config
 from cvfl.common.seeding import rng
 from cvfl.rounds.algorithm import AlgorithmState, RoundContext
-from cvfl.rounds.messages import PlanInfo, RoundOutcome, RoundPlan, VehiclePlan
+from cvfl.rounds.messages import ClusterAggregate, PlanInfo, RoundOutcome, RoundPlan, VehiclePlan
 from cvfl.rounds.timeline import transfer_s
 from cvfl.server import scheduling
 from cvfl.server.algorithms.tiers import head_aggregate, mec_apply
@@ -64,7 +64,7 @@ class Vanilla:
         plan = RoundPlan(context.round_index, tuple(sorted(plans, key=lambda p: p.vehicle_id)))
         return plan, PlanInfo(schedule_seconds=schedule_seconds)
 
-    def aggregate_head(self, updates: Sequence[Update]) -> Update:
+    def aggregate_head(self, updates: Sequence[Update]) -> ClusterAggregate:
         return head_aggregate(self.config, updates)  # no heads are planned; kept so every algorithm can serve a cluster
 
     def aggregate(self, state: AlgorithmState, info: PlanInfo, outcome: RoundOutcome) -> AlgorithmState:
