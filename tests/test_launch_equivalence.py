@@ -47,3 +47,13 @@ def test_an_attacked_run_is_the_same_over_the_network(tmp_path, kind):
     networked = _launched(config, tmp_path)
     assert sum(m["n_attackers_participating"] for m in simulated) > 0
     assert_same_metrics(networked, simulated)
+
+
+def test_a_defended_run_rejects_the_same_vehicles_at_both_tiers_over_the_network(tmp_path):
+    """Heads screen their members (anchored) and report whom they left out; the MEC runs FLAME and quarantines."""
+    config = blobs_config("attack.fraction=0.3", "attack.kind=sign-flip", "attack.scale=3", "aggregation.mec=flame",
+                          "aggregation.head=anchored", "aggregation.quarantine_rounds=1", vehicles=10, rounds=3, seed=6)
+    simulated, _ = run_simulation(config)
+    networked = _launched(config, tmp_path)
+    assert all(m["head_rejected_ids"] for m in simulated) and any(m["rejected_ids"] for m in simulated)
+    assert_same_metrics(networked, simulated)

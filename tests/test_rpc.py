@@ -27,12 +27,13 @@ def _delta(seed, size=P):
 
 
 def _header(vehicle, round_index=3, version=0, num_samples=None, contributors=None, protocol=PROTOCOL_VERSION,
-            train_loss=0.5, member_losses=None):
+            train_loss=0.5, member_losses=None, rejected_members=()):
     member_losses = member_losses or {}
     return pb.UpdateHeader(protocol_version=protocol, vehicle_id=vehicle, round=round_index, model_version=version,
                            num_samples=SAMPLES.get(vehicle, 1) if num_samples is None else num_samples,
                            contributors=[vehicle] if contributors is None else contributors, train_loss=train_loss,
-                           member_losses_ids=list(member_losses), member_losses=list(member_losses.values()))
+                           member_losses_ids=list(member_losses), member_losses=list(member_losses.values()),
+                           rejected_members=list(rejected_members))
 
 
 def _received(fleet):
@@ -103,6 +104,15 @@ BAD_UPLOADS = {
                            C.INVALID_ARGUMENT, "not the total its contributors reported in Step 1"),
     "contributor not in the cluster": (lambda s, ch: _upload(s, _header(0, num_samples=500, contributors=[0, 3]), _delta(2)),
                                        C.INVALID_ARGUMENT, "name only its planned members, each once"),
+    "left out a vehicle outside the cluster": (
+        lambda s, ch: _upload(s, _header(0, num_samples=300, contributors=[0, 1], rejected_members=[3]), _delta(2)),
+        C.INVALID_ARGUMENT, "rejected_members must name planned members"),
+    "left out a member it also aggregated": (
+        lambda s, ch: _upload(s, _header(0, num_samples=300, contributors=[0, 1], rejected_members=[1]), _delta(2)),
+        C.INVALID_ARGUMENT, "rejected_members must name planned members"),
+    "left out a member twice": (
+        lambda s, ch: _upload(s, _header(0, num_samples=300, contributors=[0, 1], rejected_members=[2, 2]), _delta(2)),
+        C.INVALID_ARGUMENT, "each once"),
     "past its emulated deadline": (lambda s, ch: _upload(s, _header(3), _delta(3)), C.DEADLINE_EXCEEDED, "deadline missed"),
     "loss of a vehicle outside the cluster": (
         lambda s, ch: _upload(s, _header(0, num_samples=600, contributors=[0, 1, 2], member_losses={1: 0.1, 4: 0.2}), _delta(2)),
@@ -129,6 +139,15 @@ def test_a_bad_upload_is_refused_and_changes_nothing(mec, case):
     received = [r.update for r in _received(fleet)]
     expected = [Update(_delta(2), 600), Update(_delta(4), 500)]
     np.testing.assert_array_equal(apply_updates({0: base[0]}, received)[0], apply_updates({0: base[0]}, expected)[0])
+
+
+def test_a_head_that_left_out_a_member_reports_it_and_the_member_is_not_lost(mec):
+    fleet, stub, _, _ = mec
+    _upload(stub, _header(0, num_samples=300, contributors=[0, 1], rejected_members=[2]), _delta(2))
+    (received,) = _received(fleet)
+    assert (received.contributors, received.rejected_members) == ((0, 1), (2,))
+    plan = RoundPlan(fleet.round, tuple(sorted(fleet.plans.values(), key=lambda p: p.vehicle_id)))
+    assert 2 not in settle(plan, fleet.uploads).lost
 
 
 def test_a_duplicate_upload_is_refused(mec):
