@@ -23,7 +23,6 @@ from pathlib import Path
 import pytest
 from packaging.requirements import Requirement
 from packaging.version import Version
-from typer.main import get_command
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -32,6 +31,7 @@ else:
 
 from cvfl.common import cli_options as opt
 from cvfl.common.datasets import DEBIAN_FASHION_MNIST_DIR
+from tests.cli_argv import parse_cli
 
 yaml = pytest.importorskip("yaml", reason="PyYAML parses the compose files (pip install pyyaml)")
 
@@ -123,23 +123,6 @@ def compose_model(files=BASE, env: dict[str, str] | None = None, profiles=("host
         if isinstance(service.get("command"), str):
             service["command"] = shlex.split(service["command"])
     return model
-
-
-def parse_cli(argv: list[str]) -> dict:
-    """Return the parameters the real program would get from ``argv`` (raises on an unknown flag).
-
-    For a program of subcommands (``cvfl certs DIR ...``): the subcommand's parameters.
-    """
-    program, *args = argv
-    assert program in SCRIPTS, f"{program!r} is no console script of pyproject.toml ({', '.join(SCRIPTS)})"
-    module = __import__(SCRIPTS[program].split(":")[0], fromlist=["app"])
-    command, name = get_command(module.app), program
-    while hasattr(command, "list_commands"):  # a group (typer's vendored click: no isinstance)
-        assert args, f"{name} needs a subcommand"
-        subcommand, *args = args
-        command, name = command.get_command(command.context_class(command), subcommand), f"{name} {subcommand}"
-        assert command is not None, f"{name}: no such command"
-    return command.make_context(name, args).params
 
 
 _SHELL_CONTROL = {";", "&&", "||", "|", "(", ")", ");", "if", "then", "elif", "else", "fi", "[", "]"}
