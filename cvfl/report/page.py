@@ -15,15 +15,19 @@ from cvfl.report.grid import grid_summary, grid_tables, plot_grid
 from cvfl.report.load import ExperimentData, load_experiments
 from cvfl.report.matching import matching_summary, matching_table, plot_matching
 from cvfl.report.numbers import fill_placeholders
+from cvfl.report.robustness import plot_robustness, robustness_summary, robustness_tables
 from cvfl.report.style import markdown
 
 FIGURES: dict[str, Callable[[ExperimentData], Figure]] = {
-    "curves": plot_curves, "grid": plot_grid, "matching": plot_matching}
+    "curves": plot_curves, "grid": plot_grid, "matching": plot_matching,
+    "robustness": plot_robustness}
 TABLES: dict[str, Callable[[ExperimentData], str]] = {
     "curves": lambda d: "\n\n".join(t for t in (curves_table(d), gap_table(d), diff_table(d)) if t),
-    "grid": grid_tables, "matching": matching_table}
+    "grid": grid_tables, "matching": matching_table,
+    "robustness": robustness_tables}
 SUMMARIES: dict[str, Callable[[ExperimentData], list[list[str]]]] = {
-    "curves": curves_summary, "grid": grid_summary, "matching": matching_summary}
+    "curves": curves_summary, "grid": grid_summary, "matching": matching_summary,
+    "robustness": robustness_summary}
 
 
 def figure_kind(data: ExperimentData) -> str:
