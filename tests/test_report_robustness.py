@@ -160,7 +160,7 @@ def test_acceptance_table_gives_the_best_defence_and_fedavg_each_against_the_hon
         "10.00 ± 0.00", "-72.0 ± 2.0", "-74.0", "3"]
     assert _row(table, "`scale` | 30 %")[2:7] == ["FLAME", "79.50 ± 1.41 (2 seeds)", "-1.5 ± 0.0", "-1.5", "2"]
     assert _row(table, "`label-flip` | 30 %")[2:6] == ["median", "79.00 ± 2.00", "-3.0 ± 0.0", "-3.0"]
-    assert "the honest run of FedAvg (no defence)" in table
+    assert "Against the reference, FedAvg (no defence) without attackers" in table
 
 
 def test_honest_cost_is_each_defence_without_attackers_minus_fedavg_paired_by_seed(robust):

@@ -50,6 +50,10 @@ class Defence:
     honest: str | None = None
     cells: dict[tuple[str, float], str] = field(default_factory=dict)
 
+    def variant_at(self, kind: str, fraction: float) -> str | None:
+        """Return the variant of the cell, the honest run at fraction 0 (whatever the kind), or None."""
+        return self.honest if fraction == 0 else self.cells.get((kind, fraction))
+
 
 def _is_plain(variant: dict) -> bool:
     config = variant["config"]
@@ -93,14 +97,14 @@ def _percent(fraction: float) -> str:
 
 def cell(data: ExperimentData, defence: Defence, kind: str, fraction: float) -> Stat | None:
     """Return the final test accuracy of ``defence`` under ``fraction`` attackers of ``kind`` (0: its honest run)."""
-    variant = defence.honest if fraction == 0 else defence.cells.get((kind, fraction))
+    variant = defence.variant_at(kind, fraction)
     return None if variant is None else ours(data, variant, defence.algorithm, METRIC)
 
 
 def paired_gap(data: ExperimentData, defence: Defence, kind: str, fraction: float,
                against: Defence) -> dict[int, float]:
     """Return ``{seed: defence's final test accuracy at the cell − the honest run of against}`` for common seeds."""
-    variant = defence.honest if fraction == 0 else defence.cells.get((kind, fraction))
+    variant = defence.variant_at(kind, fraction)
     if variant is None or against.honest is None:
         return {}
     values = metric_values(data.runs.get((variant, defence.algorithm), []), METRIC)
@@ -218,8 +222,8 @@ def acceptance_table(data: ExperimentData) -> str:
     header = ["attack", "attackers", "best defence", "its accuracy (%)", "it − reference (points)",
               "worst seed (points)", "paired seeds", f"{name}: accuracy (%)", f"{name} − reference (points)",
               "worst seed (points)", "paired seeds"]
-    return (f"**Against the reference, the honest run of {name} (no attacker): final test accuracy minus the "
-            "reference's of the same seed (mean ± std, and the lowest seed)**\n\n" + markdown(header, rows))
+    return (f"**Against the reference, {name} without attackers: final test accuracy minus the reference's "
+            "of the same seed (mean ± std, and the lowest seed)**\n\n" + markdown(header, rows))
 
 
 def honest_cost_table(data: ExperimentData) -> str:
