@@ -105,6 +105,9 @@ def curves(tmp_path):
                    ["run.scenario='parking-lot'", "run.algorithm='vanilla'", f"run.seed={seed}"],
                    [0.3, 0.4, final - 0.05], participants=4, heads=0)
     (directory / "mlp" / "cvfl" / "seed4").mkdir()  # a run that never finished: ignored
+    orphan = directory / "mlp" / "vanilla" / "seed5"  # a summary whose metrics are gone (a killed sweep's worker)
+    orphan.mkdir()
+    (orphan / "summary.json").write_text('{"final_test_accuracy": 0.99}')
     return load_experiments([tmp_path / "out"])[0]
 
 

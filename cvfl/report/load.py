@@ -52,15 +52,17 @@ class ExperimentData:
 
 
 def _read_run(directory: Path, kind: str) -> Run | None:
-    """Return the finished run in ``directory``, or None if it has not finished."""
+    """Return the finished run in ``directory``, or None if it has not finished (or is incomplete on disk:
+    a summary without its metrics or rows, which `cvfl experiment run` redoes)."""
     try:
         summary = json.loads((directory / "summary.json").read_text())
         seed = int(directory.name.removeprefix("seed"))
+        if kind == "matching-bench":
+            return Run(seed, summary, rows=json.loads((directory / "rows.json").read_text()))
+        lines = (directory / "metrics.jsonl").read_text().splitlines()
     except (OSError, ValueError):
         return None
-    if kind == "matching-bench":
-        return Run(seed, summary, rows=json.loads((directory / "rows.json").read_text()))
-    metrics = [json.loads(line) for line in (directory / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    metrics = [json.loads(line) for line in lines if line.strip()]
     try:
         config = load_config(directory / "config.toml")
     except ConfigError:
