@@ -92,7 +92,8 @@ def _write(directory, variant: str, seed: int, accuracy: float, precision=None, 
     run = directory / variant / "cvfl" / f"seed{seed}"
     _write_run(run, [f"run.seed={seed}"], [0.5, accuracy])
     summary = json.loads((run / "summary.json").read_text())
-    summary.update(detection_precision=precision, detection_recall=recall)
+    summary.update(detection_precision=precision, detection_recall=recall, suspect_precision=precision,
+                   suspect_recall=recall)
     (run / "summary.json").write_text(json.dumps(summary))
 
 
@@ -172,8 +173,8 @@ def test_honest_cost_is_each_defence_without_attackers_minus_fedavg_paired_by_se
 
 
 def test_detection_tables_average_the_seeds_that_define_a_score_and_show_a_dash_where_none_does(robust):
-    tables = detection_tables(robust)
-    precision, recall = tables.split("**Detection recall")
+    tables = detection_tables(robust).split("**Verdicts: precision")[1]  # the suspects' tables come first
+    precision, recall = tables.split("**Verdicts: recall")
     assert "20 % attackers" in precision
     assert _row(precision, "FLAME")[1:3] == [f"0.95 ± {np.std([0.9, 1.0, 0.95], ddof=1):.2f}", "0.90 ± 0.14 (2 seeds)"]
     assert _row(precision, "median")[1:] == ["—"] * 6

@@ -96,7 +96,7 @@ def test_an_update_that_is_not_finite_enters_no_aggregate():
 
 
 def test_detection_is_scored_against_the_emulated_truth():
-    from cvfl.server.runner import detection
+    from cvfl.server.detection import detection
 
     history = [{"uploads": [[0, [0, 1]], [2, [2]], [3, [3]]], "rejected_ids": [0, 3]},  # 0 carries attacker 1
                {"uploads": [[4, [4]], [5, [5]]], "rejected_ids": []}]
@@ -107,7 +107,7 @@ def test_detection_is_scored_against_the_emulated_truth():
 
 
 def test_detection_counts_the_heads_verdicts_and_for_claim_attacks_the_capped_claims():
-    from cvfl.server.runner import detection
+    from cvfl.server.detection import detection
 
     # head 0 left out member 1 (malicious) and member 2 (honest); its upload then carries no poison
     history = [{"uploads": [[0, [0, 3]], [4, [4, 5]]], "rejected_ids": [4], "head_rejected_ids": [1, 2],
@@ -153,3 +153,15 @@ def test_flame_noise_at_the_mec_is_seeded_by_the_round():
     quiet, _ = mec_apply(blobs_config("aggregation.mec=flame"), versions, received, round_index=3)
     np.testing.assert_array_equal(first[0], again[0])  # the same round: the same noise
     assert not np.array_equal(first[0], other[0]) and not np.array_equal(first[0], quiet[0])
+
+
+def test_a_suspect_is_a_vehicle_judged_against_in_most_of_its_verdicts():
+    from cvfl.server.detection import suspects
+
+    round_ = {"uploads": [[0, [0, 1]], [4, [4, 5]]], "rejected_ids": [4], "head_rejected_ids": [2], "capped_ids": [9]}
+    kept = {"uploads": [[0, [0, 1, 2]], [4, [4]]], "rejected_ids": [], "head_rejected_ids": [], "capped_ids": [9]}
+    # 4: rejected 3 of 4 times; 2: left out 3 of 4; 9: capped every round; 0, 1, 5: never against
+    history = [round_, round_, round_, kept]
+    assert suspects(history) == frozenset({2, 4, 9})
+    assert suspects(history, rate=0.8) == frozenset({9})
+    assert suspects(history[:1]) == frozenset({9})  # judged once is not enough to be named, capped is

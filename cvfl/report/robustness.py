@@ -16,7 +16,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from matplotlib.figure import Figure
 
-from cvfl.report.load import ExperimentData
+from cvfl.report.load import ExperimentData, Run
+from cvfl.server.detection import detection_scores
 from cvfl.report.numbers import Stat, fmt, mean_std, metric_values, ours
 from cvfl.report.style import algorithm_name, figure_legend, markdown, suptitle
 
@@ -27,10 +28,12 @@ METRIC = "final_test_accuracy"
 ACCEPTANCE_FRACTIONS = (0.2, 0.3)
 #: Attacker fraction of the detection tables and the summary rows (``[report] detection_fraction`` overrides).
 DETECTION_FRACTION = 0.2
-#: Per-run detection scores of ``summary.json``: field → table heading.
+#: Per-run detection scores (cvfl.server.detection, as in ``summary.json``): field → table heading.
 DETECTION_FIELDS = {
-    "detection_precision": "Detection precision (share of rejected uploads that were poisoned)",
-    "detection_recall": "Detection recall (share of poisoned uploads that were rejected)",
+    "suspect_precision": "Suspects named: precision (share of the named vehicles that are attackers)",
+    "suspect_recall": "Suspects named: recall (share of the attackers named)",
+    "detection_precision": "Verdicts: precision (share of the rejections and capped claims that caught poison)",
+    "detection_recall": "Verdicts: recall (share of the poison caught)",
 }
 
 _COLORS = ("tab:gray", "tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink",
@@ -242,10 +245,18 @@ def honest_cost_table(data: ExperimentData) -> str:
             f"paired by seed ({ref.name}: {_stat_text(cell(data, ref, '', 0.0), most)} %)**\n\n" + markdown(header, rows))
 
 
+def _scores(run: Run) -> dict:
+    """Return the run's detection scores: its summary's, and those its summary predates recomputed from its
+    metrics and configuration by the same function (cvfl.server.detection)."""
+    if all(field in run.summary for field in DETECTION_FIELDS) or run.config is None:
+        return run.summary
+    return detection_scores(run.metrics, run.config) | run.summary
+
+
 def detection_stat(data: ExperimentData, defence: Defence, kind: str, fraction: float, score: str) -> Stat | None:
     """Return a ``summary.json`` detection score of the cell over the seeds where it is defined, or None."""
     variant = defence.cells.get((kind, fraction))
-    values = [r.summary.get(score) for r in data.runs.get((variant, defence.algorithm), [])] if variant else []
+    values = [_scores(r).get(score) for r in data.runs.get((variant, defence.algorithm), [])] if variant else []
     values = [float(v) for v in values if v is not None]
     return (*mean_std(values), len(values)) if values else None
 

@@ -15,7 +15,6 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from cvfl.common.attacks import run_attackers
 from cvfl.common.channel import RadioParams
 from cvfl.common.config import Config, dumps_config
 from cvfl.common.errors import QuorumLost
@@ -26,6 +25,7 @@ from cvfl.common.seeding import seed_everything
 from cvfl.common.task import Task, load_task
 from cvfl.common.world import World, WorldParams
 from cvfl.rounds.algorithm import Algorithm, load_algorithm
+from cvfl.server.detection import detection_scores
 from cvfl.server.engine import TIMING_FIELDS, Fleet, RoundEngine
 from cvfl.server.outputs import RunOutputs
 
@@ -125,37 +125,6 @@ def summarize(history: Sequence[dict], wall_seconds: float, vehicles_joined: int
     }
 
 
-def detection(history: Sequence[dict], attackers: frozenset[int], kind: str = "scale") -> dict:
-    """Return the precision and recall of the defences' verdicts against the emulated truth.
-
-    A verdict is a rejection at either tier or a capped claim. What can be poisoned
-    depends on the attack ``kind``: with ``sample-inflation`` it is the claims (each
-    malicious vehicle's Step 1 report, every round: caught when capped); with any other
-    kind, the updates: an upload to the MEC carrying a malicious contribution (caught
-    when the MEC rejects its sender), and a malicious member's update at an honest or
-    malicious head (caught when the head's rule leaves it out). Precision is None
-    without verdicts, recall None without poison.
-    """
-    claims = kind == "sample-inflation"
-    hits = verdicts = poisoned = 0
-    for m in history:
-        rejected, left_out = set(m.get("rejected_ids", ())), set(m.get("head_rejected_ids", ()))
-        capped = set(m.get("capped_ids", ()))
-        verdicts += len(rejected) + len(left_out) + len(capped)
-        if claims:
-            hits += len(capped & attackers)
-            poisoned += len(attackers)
-            continue
-        for sender, contributors in m["uploads"]:
-            bad = bool(attackers & set(contributors))
-            hits += bad and sender in rejected
-            poisoned += bad
-        hits += len(left_out & attackers)
-        poisoned += len(left_out & attackers)
-    return {"detection_precision": hits / verdicts if verdicts else None,
-            "detection_recall": hits / poisoned if poisoned else None}
-
-
 def run_engine(
     engine: RoundEngine, config: Config, outputs: RunOutputs | None = None,
     on_round: Callable[[dict], None] | None = None, started: float | None = None,
@@ -189,9 +158,8 @@ def run_engine(
 
     def finish(status: str) -> dict:
         joined = config.run.vehicles if vehicles_joined is None else vehicles_joined
-        attackers = run_attackers(config)
-        summary = summarize(history, time.perf_counter() - started, joined, config.run.vehicles) | detection(
-            history, attackers, config.attack.kind) | {
+        summary = summarize(history, time.perf_counter() - started, joined, config.run.vehicles) | detection_scores(
+            history, config) | {
             "vehicles_lost": int(vehicles_lost()) if vehicles_lost is not None else 0,
             "resumed_from_round": first_round - 1,
             "status": status,

@@ -1,0 +1,83 @@
+"""Detection scored against the emulated truth: per verdict, and per vehicle named a suspect (pure functions).
+
+The defences give *verdicts* each round: a rejection at the MEC (``rejected_ids``), at a
+cluster-head (``head_rejected_ids``) and a capped claim (``capped_ids``). Over a run they
+name *suspects*: the vehicles judged against in at least ``SUSPECT_RATE`` of the times
+they were judged. Both are scored against the attackers the seed drew
+(:func:`cvfl.common.attacks.run_attackers`); docs/robustness.md defines them.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Sequence
+
+from cvfl.common.attacks import run_attackers
+from cvfl.common.config import Config
+
+SUSPECT_RATE = 0.75
+"""The share of its verdicts against it that makes a vehicle a suspect (decisions #81)."""
+
+
+def detection(history: Sequence[dict], attackers: frozenset[int], kind: str = "scale") -> dict:
+    """Return the precision and recall of the defences' verdicts against the emulated truth.
+
+    A verdict is a rejection at either tier or a capped claim. What can be poisoned
+    depends on the attack ``kind``: with ``sample-inflation`` it is the claims (each
+    malicious vehicle's Step 1 report, every round: caught when capped); with any other
+    kind, the updates: an upload to the MEC carrying a malicious contribution (caught
+    when the MEC rejects its sender), and a malicious member's update at an honest or
+    malicious head (caught when the head's rule leaves it out). Precision is None
+    without verdicts, recall None without poison.
+    """
+    claims = kind == "sample-inflation"
+    hits = verdicts = poisoned = 0
+    for m in history:
+        rejected, left_out = set(m.get("rejected_ids", ())), set(m.get("head_rejected_ids", ()))
+        capped = set(m.get("capped_ids", ()))
+        verdicts += len(rejected) + len(left_out) + len(capped)
+        if claims:
+            hits += len(capped & attackers)
+            poisoned += len(attackers)
+            continue
+        for sender, contributors in m["uploads"]:
+            bad = bool(attackers & set(contributors))
+            hits += bad and sender in rejected
+            poisoned += bad
+        hits += len(left_out & attackers)
+        poisoned += len(left_out & attackers)
+    return {"detection_precision": hits / verdicts if verdicts else None,
+            "detection_recall": hits / poisoned if poisoned else None}
+
+
+def suspects(history: Sequence[dict], rate: float = SUSPECT_RATE) -> frozenset[int]:
+    """Return the vehicles the run's verdicts name: judged at least twice and against in ≥ ``rate`` of them,
+    or capped in ≥ ``rate`` of the rounds.
+
+    A vehicle is judged as a sender (rejected or not by the MEC), and as a member its head
+    kept or left out; a member of an aggregate the MEC rejected is not judged by that.
+    """
+    judged, against, capped = Counter(), Counter(), Counter()
+    for m in history:
+        rejected = set(m.get("rejected_ids", ()))
+        for sender, contributors in m["uploads"]:
+            judged[sender] += 1
+            against[sender] += sender in rejected
+            judged.update(contributors[1:])
+        judged.update(m.get("head_rejected_ids", ()))
+        against.update(m.get("head_rejected_ids", ()))
+        capped.update(m.get("capped_ids", ()))
+    named = {k for k, n in judged.items() if n >= 2 and against[k] >= rate * n}
+    return frozenset(named | {k for k, n in capped.items() if n >= rate * len(history)})
+
+
+def detection_scores(history: Sequence[dict], config: Config) -> dict:
+    """Return the run's detection fields of ``summary.json``: per verdict and per suspect (None: undefined)."""
+    attackers = run_attackers(config)
+    named = suspects(history)
+    hits = len(named & attackers)
+    return detection(history, attackers, config.attack.kind) | {
+        "suspects": sorted(named),
+        "suspect_precision": hits / len(named) if named else None,
+        "suspect_recall": hits / len(attackers) if attackers else None,
+    }
