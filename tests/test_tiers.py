@@ -143,6 +143,29 @@ def test_a_sender_rejected_r_rounds_in_a_row_is_no_longer_made_head():
     assert [m["cluster_heads"] for m in free] != [m["cluster_heads"] for m in history]
 
 
+def test_a_vehicle_rejected_in_half_of_its_verdicts_so_far_is_no_longer_made_head():
+    from collections import Counter
+
+    from cvfl.simulation import run_simulation
+
+    overrides = ("attack.fraction=0.3", "attack.kind=sign-flip", "attack.scale=3", "aggregation.mec=flame",
+                 "aggregation.head=anchored", "aggregation.quarantine_rate=0.5")
+    history, _ = run_simulation(blobs_config(*overrides, vehicles=10, rounds=5, seed=6))
+    judged, against, barred = Counter(), Counter(), 0
+    for before, after in zip(history, history[1:]):
+        for sender, contributors in before["uploads"]:
+            judged.update(contributors)
+            against[sender] += sender in before["rejected_ids"]
+        judged.update(before["head_rejected_ids"])
+        against.update(before["head_rejected_ids"])
+        record = {k for k, n in judged.items() if n >= 2 and against[k] >= 0.5 * n}
+        assert not record & set(after["cluster_heads"]), (after["round"], sorted(record))
+        barred += len(record)
+    assert barred  # the record barred someone
+    free, _ = run_simulation(blobs_config(*overrides[:-1], vehicles=10, rounds=5, seed=6))
+    assert [m["cluster_heads"] for m in free] != [m["cluster_heads"] for m in history]
+
+
 def test_flame_noise_at_the_mec_is_seeded_by_the_round():
     versions = (np.zeros(16, np.float32),)
     received = [_received(s, 0, s) for s in range(5)]

@@ -188,6 +188,8 @@ class AggregationConfig:
     batch_floor: float = 0.5
     # a sender the MEC's rule rejected this many rounds in a row is no longer made cluster-head (0: never)
     quarantine_rounds: int = 0
+    # ... and so is a vehicle judged against in at least this share of its verdicts so far, of ≥ 2 (0: never)
+    quarantine_rate: float = 0.0
 
 
 @dataclass
@@ -376,6 +378,8 @@ def validate(config: Config) -> Config:
         raise ConfigError(f"aggregation.trim_ratio = {config.aggregation.trim_ratio} must be < 0.5 (it is cut at each end)")
     if not -1 <= config.aggregation.min_cosine <= 1:
         raise ConfigError(f"aggregation.min_cosine = {config.aggregation.min_cosine} must be in [-1, 1] (a cosine)")
+    if not 0 <= config.aggregation.quarantine_rate <= 1:
+        raise ConfigError(f"aggregation.quarantine_rate = {config.aggregation.quarantine_rate} must be in [0, 1] (a share)")
     if not config.aggregation.norm_ratio > 0:
         raise ConfigError(f"aggregation.norm_ratio = {config.aggregation.norm_ratio} must be > 0")
     if config.data.min_shards > config.data.max_shards:

@@ -39,6 +39,8 @@ class CvflState(AlgorithmState):
     clustering_attempts: int = 0  # Step 5 rounds run so far
     accuracy_history: tuple[float, ...] = ()  # mean local accuracy after each round
     rejection_streaks: tuple[int, ...] = ()  # per vehicle: rounds in a row the MEC's rule rejected its upload
+    verdicts: tuple[int, ...] = ()  # per vehicle: times its update was judged (by the MEC, or by its head)
+    verdicts_against: tuple[int, ...] = ()  # ... and of those, rejected
 
 
 class Cvfl:
@@ -209,7 +211,8 @@ class Cvfl:
                 return state
             # eq. 1 (or the configured robust rule), per model version
             versions, rejected = mec_apply(self.config, state.versions, outcome.received, outcome.round_index)
-            return replace(state, versions=versions, rejected=rejected,
+            judged, against = self._verdicts(state, outcome, rejected)
+            return replace(state, versions=versions, rejected=rejected, verdicts=judged, verdicts_against=against,
                            rejection_streaks=self._streaks(state, outcome, rejected))
         state = replace(state, clustering_attempts=state.clustering_attempts + 1)
         if len(updates) < 2:
@@ -225,9 +228,27 @@ class Cvfl:
         return replace(state, versions=tuple(clustering.model_versions_from_clusters(state.versions[0], updates, labels)))
 
     def quarantined(self, state: CvflState) -> frozenset[int]:
-        """Return the vehicles rejected ``aggregation.quarantine_rounds`` rounds in a row: no longer heads."""
-        rounds = self.config.aggregation.quarantine_rounds
-        return frozenset(k for k, n in enumerate(state.rejection_streaks) if rounds and n >= rounds)
+        """Return the vehicles no longer made heads: rejected ``aggregation.quarantine_rounds`` rounds in a row,
+        or in at least ``aggregation.quarantine_rate`` of their (two or more) verdicts so far."""
+        rounds, rate = self.config.aggregation.quarantine_rounds, self.config.aggregation.quarantine_rate
+        streak = {k for k, n in enumerate(state.rejection_streaks) if rounds and n >= rounds}
+        record = {k for k, (n, bad) in enumerate(zip(state.verdicts, state.verdicts_against))
+                  if rate and n >= 2 and bad >= rate * n}
+        return frozenset(streak | record)
+
+    def _verdicts(self, state: CvflState, outcome: RoundOutcome,
+                  rejected: Sequence[int]) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """Return each vehicle's verdict counts after this round (as cvfl.server.detection.suspects counts them):
+        judged as a sender, or as a member its head kept or left out; against when rejected."""
+        judged = list(state.verdicts or (0,) * self.config.run.vehicles)
+        against = list(state.verdicts_against or (0,) * self.config.run.vehicles)
+        for r in outcome.received:
+            for k in (*r.contributors, *r.rejected_members):
+                judged[k] += 1
+            against[r.sender_id] += r.sender_id in rejected
+            for k in r.rejected_members:
+                against[k] += 1
+        return tuple(judged), tuple(against)
 
     def _streaks(self, state: CvflState, outcome: RoundOutcome, rejected: Sequence[int]) -> tuple[int, ...]:
         """Return each vehicle's rejection streak after this round: +1 if rejected (by the MEC, or by its
