@@ -1,8 +1,14 @@
-"""Running run specs: resumably, each failure isolated, over a pool of worker processes.
+"""Running run specs: resumably, each failure isolated, over a backend that executes them.
 
 A run whose ``summary.json`` exists for the same configuration is skipped; any
 other run (new, half-written, or finished with a different configuration) is
 (re)done. ``OUT/runs-log.jsonl`` records each invocation's wall and CPU time.
+
+A *backend* is the one seam between deciding what to run and running it: a
+callable that executes each given spec with :func:`execute_run` and hands every
+outcome to ``finish`` as it arrives. :func:`process_backend` runs them in this
+process or a pool of worker processes; :mod:`cvfl.experiments.ray_backend` as
+Ray tasks.
 """
 
 from __future__ import annotations
@@ -55,7 +61,8 @@ class RunOutcome:
     summary: dict[str, Any] = field(default_factory=dict)
 
 
-def _write_error(run: RunSpec, text: str) -> None:
+def write_error(run: RunSpec, text: str) -> None:
+    """Write ``text`` to the run's ``error.txt`` (best effort: a failure to write is not a second failure)."""
     try:
         run.out_dir.mkdir(parents=True, exist_ok=True)
         (run.out_dir / "error.txt").write_text(text)
@@ -78,7 +85,7 @@ def execute_run(run: RunSpec) -> RunOutcome:
             _, summary = run_simulation(run.config(), run.out_dir)
     except Exception as exc:  # noqa: BLE001 - one failed run must not stop the others
         error = f"{type(exc).__name__}: {exc}"
-        _write_error(run, f"{run.label}\n{error}\n\noverrides:\n" + "\n".join(run.overrides or
+        write_error(run, f"{run.label}\n{error}\n\noverrides:\n" + "\n".join(run.overrides or
                           [f"{k}={v}" for k, v in run.bench]) + "\n\n" + traceback.format_exc())
         return RunOutcome(run, "failed", time.perf_counter() - started, error)
     return RunOutcome(run, "ok", time.perf_counter() - started, summary=summary)
@@ -102,13 +109,13 @@ def _execute_bench(run: RunSpec) -> dict[str, Any]:
     return summary
 
 
-def _init_worker() -> None:
-    """Make a worker process use one CPU thread (J workers share J cores)."""
-    os.environ["OMP_NUM_THREADS"] = "1"
-    os.environ["MKL_NUM_THREADS"] = "1"
+def init_worker(threads: int = 1) -> None:
+    """Make a worker process use ``threads`` CPU threads (J one-thread workers share J cores)."""
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    os.environ["MKL_NUM_THREADS"] = str(threads)
     import torch
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads)
 
 
 def _cost(run: RunSpec) -> float:
@@ -134,13 +141,35 @@ class RunnerReport:
         return [o for o in self.ran if o.status != "ok"]
 
 
+Backend = Callable[[Sequence[RunSpec], Callable[[RunOutcome], None]], None]
+"""Executes every given run (each with :func:`execute_run`) and calls ``finish`` with each outcome as it arrives."""
+
+
+def process_backend(jobs: int) -> Backend:
+    """Return the backend that runs in this process (``jobs`` = 1) or over ``jobs`` worker processes."""
+    if jobs < 1:
+        raise ConfigError(f"--jobs must be ≥ 1, got {jobs}")
+
+    def execute(todo: Sequence[RunSpec], finish: Callable[[RunOutcome], None]) -> None:
+        if jobs == 1 or len(todo) <= 1:
+            if todo:
+                _init_torch_threads()
+            for run in todo:
+                finish(execute_run(run))
+        else:
+            _run_pool(todo, jobs, finish)
+
+    return execute
+
+
 def run_experiments(
     runs: Sequence[RunSpec],
     jobs: int = 1,
     on_start: Callable[[int], None] | None = None,
     on_done: Callable[[RunOutcome], None] | None = None,
+    backend: Backend | None = None,
 ) -> RunnerReport:
-    """Run every run not yet done, over ``jobs`` worker processes; return what happened.
+    """Run every run not yet done, over ``backend`` or ``jobs`` worker processes; return what happened.
 
     Parameters
     ----------
@@ -148,16 +177,20 @@ def run_experiments(
         From :func:`cvfl.experiments.expand`.
     jobs
         Worker processes (``spawn``ed, one torch thread each); 1 runs in this process.
+        Ignored when ``backend`` is given.
     on_start
         Called once with the number of runs that will execute.
     on_done
         Called after each run with its outcome (in completion order).
+    backend
+        Where the runs execute; default :func:`process_backend` of ``jobs``
+        (a Ray cluster: :func:`cvfl.experiments.ray_backend.ray_backend`).
 
     A run that raises is recorded as failed (its traceback in ``error.txt`` of
     its directory) and the others go on; a crashed worker fails its pending runs.
     """
-    if jobs < 1:
-        raise ConfigError(f"--jobs must be ≥ 1, got {jobs}")
+    if backend is None:
+        backend = process_backend(jobs)
     started = time.perf_counter()
     cpu_started = _cpu_seconds()
     report = RunnerReport()
@@ -179,13 +212,7 @@ def run_experiments(
         if on_done is not None:
             on_done(outcome)
 
-    if jobs == 1 or len(todo) <= 1:
-        if todo:
-            _init_torch_threads()
-        for run in todo:
-            finish(execute_run(run))
-    else:
-        _run_pool(todo, jobs, finish)
+    backend(todo, finish)
     report.wall_seconds = time.perf_counter() - started
     report.cpu_seconds = _cpu_seconds() - cpu_started
     return report
@@ -205,7 +232,7 @@ def _init_torch_threads() -> None:
 
 def _run_pool(todo: Sequence[RunSpec], jobs: int, finish: Callable[[RunOutcome], None]) -> None:
     context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=context, initializer=_init_worker) as pool:
+    with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=context, initializer=init_worker) as pool:
         pending: dict[Future, RunSpec] = {pool.submit(execute_run, run): run for run in todo}
         try:
             while pending:
@@ -216,7 +243,7 @@ def _run_pool(todo: Sequence[RunSpec], jobs: int, finish: Callable[[RunOutcome],
                         finish(future.result())
                     except BrokenProcessPool as exc:
                         message = f"worker process died: {exc or 'killed (out of memory?)'}"
-                        _write_error(run, f"{run.label}\n{message}\n")
+                        write_error(run, f"{run.label}\n{message}\n")
                         finish(RunOutcome(run, "failed", 0.0, message))
         except BaseException:
             pool.shutdown(wait=False, cancel_futures=True)
