@@ -44,8 +44,13 @@ def list_experiments(
                       "Run one with `cvfl experiment run NAME --out DIR`, all with `cvfl experiment run all`.")
 
 
-def _command_line(names: list[str], seeds: int, jobs: int, rounds: Optional[int], max_vehicles: Optional[int], out: Path) -> str:
-    parts = ["cvfl", "experiment", "run", *names, "--seeds", str(seeds), "--jobs", str(jobs)]
+def _command_line(names: list[str], seeds: int, jobs: Optional[int], rounds: Optional[int], max_vehicles: Optional[int],
+                  out: Path, ray_address: Optional[str] = None, cpus_per_run: float = 1.0) -> str:
+    parts = ["cvfl", "experiment", "run", *names, "--seeds", str(seeds)]
+    if ray_address is None or jobs is not None:
+        parts += ["--jobs", str(jobs or 1)]
+    if ray_address is not None:
+        parts += ["--ray", "--ray-address", ray_address, "--ray-cpus-per-run", f"{cpus_per_run:g}"]
     if rounds is not None:
         parts += ["--rounds", str(rounds)]
     if max_vehicles is not None:
@@ -58,12 +63,20 @@ def run(
     names: list[str] = typer.Argument(..., help="Experiment names (see `cvfl experiment list`), TOML paths, or 'all'."),
     out: Path = typer.Option(..., "--out", help="Root output directory: OUT/<experiment>/<variant>/<algorithm>/seed<S>/."),
     seeds: int = typer.Option(5, "--seeds", min=1, help="Run seeds 1 … N."),
-    jobs: int = typer.Option(1, "--jobs", "-j", min=1, help="Worker processes (one torch thread each)."),
+    jobs: Optional[int] = typer.Option(None, "--jobs", "-j", min=1,
+                                       help="Worker processes (one torch thread each) [default: 1]; with --ray, the CPUs of the local Ray."),
     rounds: Optional[int] = typer.Option(None, "--rounds", min=1, help="Override every run's rounds (smoke runs)."),
     max_vehicles: Optional[int] = typer.Option(None, "--max-vehicles", min=2,
                                                help="Matching-bench: keep instance sizes up to this (smoke runs)."),
     experiments_dir: Optional[Path] = typer.Option(None, help=EXPERIMENTS_DIR_HELP),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+    ray: bool = typer.Option(False, "--ray", help="Run each run as a Ray task (needs `pip install 'cvfl[ray]'`); "
+                             "a local Ray is started unless --ray-address names a cluster."),
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", metavar="ADDRESS",
+                                              help="Ray cluster to run on: 'auto', 'ray://HOST:PORT' or HOST:PORT "
+                                                   "(implies --ray) [default: local, started in-process]."),
+    cpus_per_run: float = typer.Option(1.0, "--ray-cpus-per-run", min=0.01,
+                                       help="With --ray: CPUs Ray reserves for each run (its whole part is its torch threads)."),
 ) -> None:
     """Run experiments × variants × algorithms × seeds, in parallel, resumably.
 
@@ -71,10 +84,17 @@ def run(
     half-written run, or one finished with another configuration, is redone.
     Configurations whose data set is missing (MNIST) are skipped with a note.
     A failed run is reported with its config and the others go on; the exit
-    status is then non-zero.
+    status is then non-zero. With --ray each run is a Ray task whose output
+    files are gathered into --out (no shared file system needed).
     """
     from cvfl.experiments import expand, log_invocation, resolve_experiments, run_experiments, write_manifests
 
+    backend = None
+    if ray or ray_address is not None:
+        from cvfl.experiments.ray_backend import LOCAL, ray_backend
+
+        ray_address = ray_address or LOCAL
+        backend = ray_backend(ray_address, num_cpus=jobs, cpus_per_run=cpus_per_run)
     experiments = resolve_experiments(names, experiments_dir)
     seed_list = list(range(1, seeds + 1))
     expansion = expand(experiments, seed_list, out, rounds=rounds, max_vehicles=max_vehicles)
@@ -101,14 +121,16 @@ def run(
                 progress.console.print(f"[red]FAILED[/red] {outcome.run.label}: {outcome.error}")
             progress.update(bar, advance=1, last=f"{outcome.run.label} ({outcome.seconds:.0f} s)")
 
-        report = run_experiments(expansion.runs, jobs=jobs, on_start=on_start, on_done=on_done)
+        report = run_experiments(expansion.runs, jobs=jobs or 1, on_start=on_start, on_done=on_done, backend=backend)
 
-    command = _command_line(names, seeds, jobs, rounds, max_vehicles, out)
-    log_invocation(out, command, report, [e.name for e in experiments], seed_list, jobs)
+    command = _command_line(names, seeds, jobs, rounds, max_vehicles, out, ray_address, cpus_per_run)
+    where = f"{jobs or 1} job(s)" if backend is None else f"Ray ({ray_address})"
+    log_invocation(out, command, report, [e.name for e in experiments], seed_list, jobs or 1,
+                   backend="processes" if backend is None else f"ray:{ray_address}")
     out_console.print(
         f"{len(expansion.runs)} runs: {len(report.ran)} ran ({len(report.stale)} redone with a changed config), "
         f"{len(report.already_done)} already done, {len(report.failed)} failed; "
-        f"wall time {report.wall_seconds / 60:.1f} min with {jobs} job(s). Outputs in {out}/"
+        f"wall time {report.wall_seconds / 60:.1f} min with {where}. Outputs in {out}/"
     )
     if report.failed:
         for outcome in report.failed:

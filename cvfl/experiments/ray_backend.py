@@ -109,8 +109,6 @@ def connected(address: str = LOCAL, num_cpus: int | None = None) -> Iterator[Any
     if ray.is_initialized():
         yield ray
         return
-    if num_cpus is not None and address != LOCAL:
-        raise ConfigError(f"--jobs sizes a local Ray only; the cluster at {address!r} has its own CPUs")
     options: dict[str, Any] = {"log_to_driver": False, "logging_level": logging.WARNING}
     if address == LOCAL:
         options |= {"num_cpus": num_cpus, "include_dashboard": False}
@@ -156,6 +154,8 @@ def ray_backend(address: str = LOCAL, num_cpus: int | None = None, cpus_per_run:
         1 (the default) is a ``--jobs`` worker's share and gives the same results bit for bit.
     """
     check_address(address)
+    if num_cpus is not None and address != LOCAL:
+        raise ConfigError(f"--jobs sizes a local Ray only; the cluster at {address!r} has its own CPUs")
     if not cpus_per_run > 0:
         raise ConfigError(f"--ray-cpus-per-run must be > 0, got {cpus_per_run}")
     import_ray()  # fail before any run starts, in one line

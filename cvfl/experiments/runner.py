@@ -250,8 +250,13 @@ def _run_pool(todo: Sequence[RunSpec], jobs: int, finish: Callable[[RunOutcome],
             raise
 
 
-def log_invocation(out: str | Path, command: str, report: RunnerReport, experiments: Sequence[str], seeds: Sequence[int], jobs: int) -> None:
-    """Append one line about this invocation to ``out/runs-log.jsonl``."""
+def log_invocation(out: str | Path, command: str, report: RunnerReport, experiments: Sequence[str], seeds: Sequence[int], jobs: int,
+                   backend: str = "processes") -> None:
+    """Append one line about this invocation to ``out/runs-log.jsonl`` (``backend``: ``processes`` or ``ray:ADDRESS``).
+
+    Its ``cpu_seconds`` are this process's and its worker processes'; a Ray sweep's line has none,
+    since the CPU time of Ray's workers is not this process's to count.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     line = {
@@ -260,6 +265,7 @@ def log_invocation(out: str | Path, command: str, report: RunnerReport, experime
         "experiments": list(experiments),
         "seeds": list(seeds),
         "jobs": jobs,
+        "backend": backend,
         "wall_seconds": round(report.wall_seconds, 1),
         "cpu_seconds": round(report.cpu_seconds, 1),
         "ran": len(report.ran),
@@ -268,5 +274,7 @@ def log_invocation(out: str | Path, command: str, report: RunnerReport, experime
         "failed": len(report.failed),
         "cpu_count": os.cpu_count(),
     }
+    if backend != "processes":
+        del line["cpu_seconds"]
     with open(out / "runs-log.jsonl", "a") as log:
         log.write(json.dumps(line) + "\n")
