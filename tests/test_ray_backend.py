@@ -261,5 +261,8 @@ def test_the_bench_runs_both_backends_on_the_same_runs_and_finds_the_same_output
     assert result["processes_runs"] == result["ray_runs"] == 4
     assert result["processes_failed"] == result["ray_failed"] == 0
     assert result["outputs_identical"] and result["differences"] == []
-    assert result["ray_over_processes"] == pytest.approx(result["ray_wall_s"] / result["processes_wall_s"])
+    assert result["ray_over_processes_wall"] == pytest.approx(result["ray_wall_s"] / result["processes_wall_s"])
+    for label in ("processes", "ray"):  # slot time outside the runs, per run
+        outside = (result[f"{label}_wall_s"] * 2 - result[f"{label}_mean_run_s"] * 4) / 4
+        assert result[f"{label}_overhead_per_run_s"] == pytest.approx(outside)
     shutil.rmtree(tmp_path / "bench")

@@ -3,11 +3,11 @@
     python -m cvfl.bench.ray_sweep fig5-freeway --seeds 2 --jobs 2 --out /tmp/ray-bench
 
 The same runs execute twice in one invocation, back to back: over ``--jobs``
-worker processes into ``OUT/processes``, then as Ray tasks on a local Ray of
+worker processes into ``OUT/processes``, and as Ray tasks on a local Ray of
 ``--jobs`` CPUs, started and stopped by the sweep, into ``OUT/ray``. Both trees
-start empty. It prints both wall times, their ratio (Ray's overhead per run,
-since both keep ``--jobs`` runs going at a time) and whether every output is the
-same in every field but the wall-clock timings (:func:`output_differences`).
+start empty. It prints both wall times and their ratio, each backend's overhead
+per run (:func:`run_ray_sweep_bench`), and whether every output is the same in
+every field but the wall-clock timings (:func:`output_differences`).
 """
 
 from __future__ import annotations
@@ -93,37 +93,64 @@ def output_differences(a: str | Path, b: str | Path) -> list[str]:
     return problems
 
 
+def _sweep(experiments: Sequence[Any], seeds: int, jobs: int, root: Path, rounds: int | None, backend: Any) -> Any:
+    """Return the report of running every run of ``experiments`` into an emptied ``root``."""
+    from cvfl.experiments import expand, run_experiments, write_manifests
+
+    if root.exists():
+        shutil.rmtree(root)  # every run executes, none is resumed
+    expansion = expand(experiments, list(range(1, seeds + 1)), root, rounds=rounds)
+    write_manifests(experiments, expansion, root)
+    return run_experiments(expansion.runs, jobs=jobs, backend=backend)
+
+
 def run_ray_sweep_bench(
     names: Sequence[str], seeds: int, jobs: int, out: str | Path, rounds: int | None = None,
-    experiments_dir: str | Path | None = None,
+    experiments_dir: str | Path | None = None, repeats: int = 1,
 ) -> dict[str, Any]:
-    """Return the wall times of the same runs over ``jobs`` processes and on a local Ray of ``jobs`` CPUs, and their ratio."""
-    from cvfl.experiments import expand, resolve_experiments, run_experiments, write_manifests
+    """Return the wall times of the same runs over ``jobs`` processes and on a local Ray of ``jobs`` CPUs, and their ratio.
+
+    ``repeats`` sweeps per backend, alternating which goes first (processes, Ray,
+    Ray, processes, …) so that a change of the machine's load hits both alike.
+    Besides the ratio of the wall times it reports each backend's *overhead per
+    run*: the slot time (wall × ``jobs``) not spent inside a run, per run, as a
+    percentage of the mean run; it counts start-up, scheduling, gathering and the
+    tail where fewer runs remain than slots, but not how fast the runs computed,
+    which the load of a shared machine moves more than any backend.
+    """
+    from cvfl.experiments import resolve_experiments
     from cvfl.experiments.ray_backend import ray_backend
 
     experiments = resolve_experiments(list(names), experiments_dir)
     backends = {"processes": None, "ray": ray_backend(num_cpus=jobs)}
-    result: dict[str, Any] = {}
-    for label, backend in backends.items():
-        root = Path(out) / label
-        if root.exists():
-            shutil.rmtree(root)  # every run executes, none is resumed
-        expansion = expand(experiments, list(range(1, seeds + 1)), root, rounds=rounds)
-        write_manifests(experiments, expansion, root)
-        report = run_experiments(expansion.runs, jobs=jobs, backend=backend)
+    totals = {label: {"wall": 0.0, "run": 0.0, "runs": 0, "failed": 0} for label in backends}
+    differences: list[str] = []
+    for repeat in range(repeats):
+        order = list(backends) if repeat % 2 == 0 else list(reversed(backends))
+        for label in order:
+            report = _sweep(experiments, seeds, jobs, Path(out) / label, rounds, backends[label])
+            totals[label]["wall"] += report.wall_seconds
+            totals[label]["run"] += sum(o.seconds for o in report.ran)
+            totals[label]["runs"] += len(report.ran)
+            totals[label]["failed"] += len(report.failed)
+        differences += output_differences(Path(out) / "processes", Path(out) / "ray")
+    result: dict[str, Any] = {"repeats": repeats}
+    for label, total in totals.items():
+        runs = total["runs"]
+        mean_run = total["run"] / runs if runs else math.nan
+        outside = (total["wall"] * jobs - total["run"]) / runs if runs else math.nan
         result |= {
-            f"{label}_runs": len(report.ran),
-            f"{label}_failed": len(report.failed),
-            f"{label}_wall_s": report.wall_seconds,
-            f"{label}_mean_run_s": float(np.mean([o.seconds for o in report.ran])) if report.ran else 0.0,
+            f"{label}_runs": runs,
+            f"{label}_failed": total["failed"],
+            f"{label}_wall_s": total["wall"],
+            f"{label}_mean_run_s": mean_run,
+            f"{label}_overhead_per_run_s": outside,
+            f"{label}_overhead_per_run_percent": 100.0 * outside / mean_run if runs else math.nan,
         }
-    runs = result["ray_runs"]
-    ratio = result["ray_wall_s"] / result["processes_wall_s"] if result["processes_wall_s"] else math.nan
-    differences = output_differences(Path(out) / "processes", Path(out) / "ray")
+    wall = result["processes_wall_s"]
     return result | {
-        "ray_over_processes": ratio,
-        "overhead_per_run_percent": 100.0 * (ratio - 1.0),
-        "overhead_per_run_s": (result["ray_wall_s"] - result["processes_wall_s"]) * jobs / runs if runs else math.nan,
+        "ray_over_processes_wall": result["ray_wall_s"] / wall if wall else math.nan,
+        "ray_extra_overhead_per_run_percent": result["ray_overhead_per_run_percent"] - result["processes_overhead_per_run_percent"],
         "outputs_identical": not differences,
         "differences": differences[:10],
     }
@@ -136,12 +163,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--seeds", type=int, default=2)
     parser.add_argument("--jobs", type=int, default=2, help="worker processes, and CPUs of the local Ray")
     parser.add_argument("--rounds", type=int, default=None, help="override every run's rounds")
+    parser.add_argument("--repeats", type=int, default=1, help="sweeps per backend, alternating which goes first")
     parser.add_argument("--out", type=Path, required=True, help="scratch root: OUT/processes and OUT/ray are replaced")
     args = parser.parse_args(argv)
     from cvfl.common.errors import CvflError
 
     try:
-        result = run_ray_sweep_bench(args.names, args.seeds, args.jobs, args.out, args.rounds)
+        result = run_ray_sweep_bench(args.names, args.seeds, args.jobs, args.out, args.rounds, repeats=args.repeats)
     except CvflError as exc:
         sys.exit(f"ray_sweep: error: {exc}")
     for key, value in result.items():
