@@ -64,17 +64,17 @@ def run(
     out: Path = typer.Option(..., "--out", help="Root output directory: OUT/<experiment>/<variant>/<algorithm>/seed<S>/."),
     seeds: int = typer.Option(5, "--seeds", min=1, help="Run seeds 1 … N."),
     jobs: Optional[int] = typer.Option(None, "--jobs", "-j", min=1,
-                                       help="Worker processes (one torch thread each) [default: 1]; with --ray, the CPUs of the local Ray."),
+                                       help="Worker processes (one torch thread each), default 1; with --ray, the CPUs of the local Ray (default: all)."),
     rounds: Optional[int] = typer.Option(None, "--rounds", min=1, help="Override every run's rounds (smoke runs)."),
     max_vehicles: Optional[int] = typer.Option(None, "--max-vehicles", min=2,
                                                help="Matching-bench: keep instance sizes up to this (smoke runs)."),
     experiments_dir: Optional[Path] = typer.Option(None, help=EXPERIMENTS_DIR_HELP),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
-    ray: bool = typer.Option(False, "--ray", help="Run each run as a Ray task (needs `pip install 'cvfl[ray]'`); "
+    ray: bool = typer.Option(False, "--ray", help="Run each run as a Ray task (needs the extra: pip install 'cvfl\\[ray]'); "
                              "a local Ray is started unless --ray-address names a cluster."),
     ray_address: Optional[str] = typer.Option(None, "--ray-address", metavar="ADDRESS",
                                               help="Ray cluster to run on: 'auto', 'ray://HOST:PORT' or HOST:PORT "
-                                                   "(implies --ray) [default: local, started in-process]."),
+                                                   "(implies --ray); default: a local Ray started in-process."),
     cpus_per_run: float = typer.Option(1.0, "--ray-cpus-per-run", min=0.01,
                                        help="With --ray: CPUs Ray reserves for each run (its whole part is its torch threads)."),
 ) -> None:

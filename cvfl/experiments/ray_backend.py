@@ -127,7 +127,8 @@ def _outcome(ray: Any, ref: Any, run: RunSpec) -> RunOutcome:
     try:
         outcome, files = ray.get(ref)
     except ray.exceptions.RayError as exc:  # the worker died, was cancelled, or its node was lost
-        message = f"Ray task failed: {type(exc).__name__}: {str(exc).strip().splitlines()[0] if str(exc).strip() else ''}"
+        first_line = next(iter(str(exc).strip().splitlines()), "")
+        message = f"Ray task failed: {type(exc).__name__}: {first_line}"
         write_error(run, f"{run.label}\n{message}\n\n{exc}\n")
         return RunOutcome(run, "failed", 0.0, message)
     try:
