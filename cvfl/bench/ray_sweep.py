@@ -150,7 +150,9 @@ def run_ray_sweep_bench(
     wall = result["processes_wall_s"]
     return result | {
         "ray_over_processes_wall": result["ray_wall_s"] / wall if wall else math.nan,
-        "ray_extra_overhead_per_run_percent": result["ray_overhead_per_run_percent"] - result["processes_overhead_per_run_percent"],
+        # Ray's overhead per run beyond the processes', against the processes' mean run: the acceptance's "overhead per run"
+        "ray_extra_overhead_per_run_percent":
+            100.0 * (result["ray_overhead_per_run_s"] - result["processes_overhead_per_run_s"]) / result["processes_mean_run_s"],
         "outputs_identical": not differences,
         "differences": differences[:10],
     }
