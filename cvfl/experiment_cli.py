@@ -45,12 +45,12 @@ def list_experiments(
 
 
 def _command_line(names: list[str], seeds: int, jobs: Optional[int], rounds: Optional[int], max_vehicles: Optional[int],
-                  out: Path, ray_address: Optional[str] = None, cpus_per_run: float = 1.0) -> str:
+                  out: Path, ray_address: Optional[str] = None, cpus_per_run: Optional[float] = None) -> str:
     parts = ["cvfl", "experiment", "run", *names, "--seeds", str(seeds)]
     if ray_address is None or jobs is not None:
         parts += ["--jobs", str(jobs or 1)]
     if ray_address is not None:
-        parts += ["--ray", "--ray-address", ray_address, "--ray-cpus-per-run", f"{cpus_per_run:g}"]
+        parts += ["--ray", "--ray-address", ray_address, "--ray-cpus-per-run", f"{cpus_per_run or 1.0:g}"]
     if rounds is not None:
         parts += ["--rounds", str(rounds)]
     if max_vehicles is not None:
@@ -64,7 +64,8 @@ def run(
     out: Path = typer.Option(..., "--out", help="Root output directory: OUT/<experiment>/<variant>/<algorithm>/seed<S>/."),
     seeds: int = typer.Option(5, "--seeds", min=1, help="Run seeds 1 … N."),
     jobs: Optional[int] = typer.Option(None, "--jobs", "-j", min=1,
-                                       help="Worker processes (one torch thread each), default 1; with --ray, the CPUs of the local Ray (default: all)."),
+                                       help="Worker processes (one torch thread each), default 1; "
+                                            "with --ray, the CPUs of the local Ray (default: all)."),
     rounds: Optional[int] = typer.Option(None, "--rounds", min=1, help="Override every run's rounds (smoke runs)."),
     max_vehicles: Optional[int] = typer.Option(None, "--max-vehicles", min=2,
                                                help="Matching-bench: keep instance sizes up to this (smoke runs)."),
@@ -75,8 +76,9 @@ def run(
     ray_address: Optional[str] = typer.Option(None, "--ray-address", metavar="ADDRESS",
                                               help="Ray cluster to run on: 'auto', 'ray://HOST:PORT' or HOST:PORT "
                                                    "(implies --ray); default: a local Ray started in-process."),
-    cpus_per_run: float = typer.Option(1.0, "--ray-cpus-per-run", min=0.01,
-                                       help="With --ray: CPUs Ray reserves for each run (its whole part is its torch threads)."),
+    cpus_per_run: Optional[float] = typer.Option(None, "--ray-cpus-per-run", min=0.01,
+                                                 help="With --ray: CPUs Ray reserves for each run, default 1 "
+                                                      "(its whole part is its torch threads)."),
 ) -> None:
     """Run experiments × variants × algorithms × seeds, in parallel, resumably.
 
@@ -94,7 +96,10 @@ def run(
         from cvfl.experiments.ray_backend import LOCAL, ray_backend
 
         ray_address = ray_address or LOCAL
+        cpus_per_run = 1.0 if cpus_per_run is None else cpus_per_run
         backend = ray_backend(ray_address, num_cpus=jobs, cpus_per_run=cpus_per_run)
+    elif cpus_per_run is not None:
+        raise CvflError("--ray-cpus-per-run applies to Ray tasks only: add --ray (or --ray-address)")
     experiments = resolve_experiments(names, experiments_dir)
     seed_list = list(range(1, seeds + 1))
     expansion = expand(experiments, seed_list, out, rounds=rounds, max_vehicles=max_vehicles)
@@ -125,7 +130,7 @@ def run(
 
     command = _command_line(names, seeds, jobs, rounds, max_vehicles, out, ray_address, cpus_per_run)
     where = f"{jobs or 1} job(s)" if backend is None else f"Ray ({ray_address})"
-    log_invocation(out, command, report, [e.name for e in experiments], seed_list, jobs or 1,
+    log_invocation(out, command, report, [e.name for e in experiments], seed_list, jobs if backend else jobs or 1,
                    backend="processes" if backend is None else f"ray:{ray_address}")
     out_console.print(
         f"{len(expansion.runs)} runs: {len(report.ran)} ran ({len(report.stale)} redone with a changed config), "

@@ -232,6 +232,18 @@ def test_jobs_do_not_size_a_cluster_and_cpus_per_run_must_be_positive():
         ray_backend(cpus_per_run=0)
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("args, message", [
+    (["--ray-cpus-per-run", "2"], "--ray-cpus-per-run applies to Ray tasks only"),
+    (["--ray-address", "auto", "--jobs", "2"], "--jobs sizes a local Ray only"),
+    (["--ray-address", "fig5-freeway"], "is not a Ray address"),
+])
+def test_cli_refuses_ray_options_that_do_not_fit_in_one_line_before_running(tmp_path, args, message):
+    result = run_cli("experiment", "run", str(blobs_experiment(tmp_path)), *args, "--out", str(tmp_path / "out"), cwd=ROOT)
+    assert message in one_line_error(result)
+    assert not (tmp_path / "out").exists()
+
+
 def test_without_ray_the_backend_says_how_to_install_it(monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray raises ImportError
     with pytest.raises(CvflError) as error:

@@ -250,9 +250,11 @@ def _run_pool(todo: Sequence[RunSpec], jobs: int, finish: Callable[[RunOutcome],
             raise
 
 
-def log_invocation(out: str | Path, command: str, report: RunnerReport, experiments: Sequence[str], seeds: Sequence[int], jobs: int,
-                   backend: str = "processes") -> None:
+def log_invocation(out: str | Path, command: str, report: RunnerReport, experiments: Sequence[str], seeds: Sequence[int],
+                   jobs: int | None, backend: str = "processes") -> None:
     """Append one line about this invocation to ``out/runs-log.jsonl`` (``backend``: ``processes`` or ``ray:ADDRESS``).
+
+    ``jobs`` is None for a Ray sweep whose CPUs Ray chose.
 
     Its ``cpu_seconds`` are this process's and its worker processes'; a Ray sweep's line has none,
     since the CPU time of Ray's workers is not this process's to count.
