@@ -1,6 +1,7 @@
 """Ray against worker processes as the backend of ``cvfl experiment run``: same outputs, what Ray costs.
 
     python -m cvfl.bench.ray_sweep fig5-freeway --seeds 2 --jobs 2 --out /tmp/ray-bench
+    python -m cvfl.bench.ray_sweep --compare runs/jobs runs/ray     # two existing trees only
 
 The same runs execute twice in one invocation, back to back: over ``--jobs``
 worker processes into ``OUT/processes``, and as Ray tasks on a local Ray of
@@ -161,14 +162,23 @@ def run_ray_sweep_bench(
 def main(argv: Sequence[str] | None = None) -> None:
     """Run the benchmark from the command line; print one ``key: value`` line per measure."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("names", nargs="+", help="experiment names or TOML paths")
+    parser.add_argument("names", nargs="*", help="experiment names or TOML paths")
+    parser.add_argument("--compare", nargs=2, type=Path, metavar=("OUT_A", "OUT_B"),
+                        help="only compare two existing output trees (e.g. of --jobs 2 and --ray) and list the differences")
     parser.add_argument("--seeds", type=int, default=2)
     parser.add_argument("--jobs", type=int, default=2, help="worker processes, and CPUs of the local Ray")
     parser.add_argument("--rounds", type=int, default=None, help="override every run's rounds")
     parser.add_argument("--repeats", type=int, default=1, help="sweeps per backend, alternating which goes first")
-    parser.add_argument("--out", type=Path, required=True, help="scratch root: OUT/processes and OUT/ray are replaced")
+    parser.add_argument("--out", type=Path, help="scratch root of a benchmark: OUT/processes and OUT/ray are replaced")
     args = parser.parse_args(argv)
     from cvfl.common.errors import CvflError
+
+    if args.compare:
+        differences = output_differences(*args.compare)
+        print("\n".join(differences) or "identical outside the timing fields")
+        sys.exit(1 if differences else 0)
+    if not args.names or args.out is None:
+        parser.error("a benchmark needs experiment names and --out (or give --compare OUT_A OUT_B)")
 
     try:
         result = run_ray_sweep_bench(args.names, args.seeds, args.jobs, args.out, args.rounds, repeats=args.repeats)
