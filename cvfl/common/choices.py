@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-SCENARIOS = ("freeway", "parking-lot")
-MOBILITY_MODES = ("resample", "continuous")
+SCENARIOS = ("freeway", "parking-lot", "sumo-freeway", "sumo-city")  # sumo-*: SUMO-driven (cvfl[sumo])
+MOBILITY_MODES = ("resample", "continuous", "sumo")
 RB_SHARING_RULES = ("exclusive", "time-slotted")
 MATCHING_METHODS = ("exact", "ilp")
 DATASETS = ("fmnist", "mnist")
@@ -14,3 +14,4 @@ CLUSTERING_MODES = ("auto", "on", "off")
 SIZE_NORMALISATION = ("max", "sum")
 ATTACKS = ("scale", "sign-flip", "gaussian", "label-flip", "sample-inflation", "free-rider")
 AGGREGATION_RULES = ("fedavg", "median", "trimmed-mean", "krum", "norm-clip", "flame")
+HANDOVER_MODES = ("drop", "forward")  # an upload handed over mid-way: lost, or forwarded over the backhaul

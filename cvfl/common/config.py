@@ -29,6 +29,7 @@ from cvfl.common.choices import (
     ATTACKS,
     CLUSTERING_MODES,
     DATASETS,
+    HANDOVER_MODES,
     LINKAGES,
     MATCHING_METHODS,
     MOBILITY_MODES,
@@ -65,6 +66,14 @@ class WorldConfig:
     # The link lifetime the road really offers, relative to the eq. 8 prediction the
     # matching uses (constant speeds). 1 = the prediction holds; < 1 = links break early.
     link_lifetime_factor: float = 1.0
+    # SUMO mobility (world.mobility = "sumo", or a sumo-* scenario; docs/mobility.md)
+    sumo_config: str = ""  # the user's own .sumocfg ("" = the scenario's generated one)
+    fcd: str = ""  # replay a recorded SUMO FCD trace (sumo --fcd-output) instead of running SUMO
+    sumo_step_s: float = 0.5  # SUMO's step length: the trajectories' time grid
+    sumo_warmup_s: float = 0.0  # simulated before round 1; 0 = the scenario's own (freeway 144 s, city 600 s)
+    sumo_horizon_s: float = 120.0  # how far the ground truth of a round looks ahead
+    gnodebs: str = ""  # "x,y; x,y" in the network's coordinates; "" = the scenario's one gNodeB
+    cell_radius_m: float = 0.0  # each gNodeB's coverage radius; 0 = the scenario's (freeway: road_length_m / 2)
 
 
 @dataclass
@@ -78,6 +87,8 @@ class RadioConfig:
     tx_power_dbm: float = 20.0  # paper: 0.1 W
     noise_dbm: float = -114.0  # paper: -114 dBm
     round_deadline_s: float = 0.0  # 0 = none: deadlines are the standing times only
+    handover: str = "drop"  # an upload whose vehicle changes cell mid-way: "drop" (lost) or "forward" (backhaul)
+    backhaul_delay_s: float = 0.005  # a forwarded upload's extra delay (cvfl's choice)
 
 
 @dataclass
@@ -220,6 +231,7 @@ _CHOICES = {
     ("run", "model"): MODELS,
     ("world", "mobility"): MOBILITY_MODES,
     ("radio", "rb_sharing"): RB_SHARING_RULES,
+    ("radio", "handover"): HANDOVER_MODES,
     ("cluster", "matching_solver"): MATCHING_METHODS,
     ("clustering", "enabled"): CLUSTERING_MODES,
     ("clustering", "linkage"): LINKAGES,
@@ -237,6 +249,11 @@ _MINIMUM = {
     ("world", "road_length_m"): (0, False),
     ("world", "v2v_range_m"): (0, False),
     ("world", "link_lifetime_factor"): (0, True),
+    ("world", "sumo_step_s"): (0, False),
+    ("world", "sumo_warmup_s"): (0, True),
+    ("world", "sumo_horizon_s"): (0, False),
+    ("world", "cell_radius_m"): (0, True),
+    ("radio", "backhaul_delay_s"): (0, True),
     ("radio", "resource_blocks"): (1, True),
     ("radio", "model_size_bits"): (0, True),
     ("radio", "rb_bandwidth_hz"): (0, False),

@@ -432,6 +432,16 @@ class World:
         self._elapsed_s.append(elapsed)
         return moved
 
+    def trajectory(self, round_index: int) -> None:
+        """Return the ground truth of round ``round_index`` apart from the estimates: none here.
+
+        Constant velocity is this world's truth, so the estimates a plan is made
+        on decide its delivery (:func:`cvfl.rounds.delivery.deliver` leaves it
+        unchanged). The SUMO world returns its trajectories'
+        (:class:`~cvfl.common.sumo_world.Trajectory`).
+        """
+        return None
+
     def _standing_time_s(self, placement: Placement) -> np.ndarray:
         return standing_time_s(placement.x_m, placement.velocity_mps, self._params.freeway.road_length_m)
 

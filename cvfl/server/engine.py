@@ -27,6 +27,7 @@ from cvfl.common.config import Config
 from cvfl.common.seeding import rng
 from cvfl.common.world import World
 from cvfl.rounds.algorithm import Algorithm, AlgorithmState, RoundContext
+from cvfl.rounds.delivery import deliver
 from cvfl.rounds.messages import Feedback, PlanInfo, RoundOutcome, RoundPlan
 from cvfl.rounds.timeline import actual_training_s, capped_deadline_s
 from cvfl.server.checkpoint import Checkpoint, capture_rng_states, restore_rng_states, state_fields
@@ -104,6 +105,8 @@ class RoundEngine:
         context = self._context(round_index, feedback)
         plan, info = self.algorithm.plan(self.state.algorithm, context)
         plan = with_weights(plan, {f.vehicle_id: f.num_samples for f in feedback})
+        # planned on the estimates, delivered on the trajectory (SUMO worlds; unchanged otherwise)
+        plan, mobility = deliver(plan, self.world.trajectory(round_index - 1))
         outcome = self.fleet.execute(plan, self.state.versions)
         algorithm_state = self.algorithm.aggregate(self.state.algorithm, info, outcome)
         self.state = EngineState(algorithm_state, self._aged(outcome),
@@ -111,6 +114,7 @@ class RoundEngine:
         next_feedback = self.fleet.feedback(round_index + 1, self.state.versions)
         metrics = self._metrics(round_index, plan, outcome, info, next_feedback)
         metrics["capped_ids"] = list(capped)
+        metrics.update(mobility)
         self.state.algorithm = self.algorithm.observe(self.state.algorithm, metrics["local_accuracy_mean"])
         metrics["wall_seconds"] = time.perf_counter() - started
         return metrics, next_feedback

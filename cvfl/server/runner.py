@@ -23,6 +23,7 @@ from cvfl.common.models import get_flat, serialized_size_bits, set_flat
 from cvfl.common.mobility import FreewayParams
 from cvfl.common.population import Population, make_population
 from cvfl.common.seeding import seed_everything
+from cvfl.common.sumo_setup import make_sumo_world, uses_sumo
 from cvfl.common.task import Task, load_task
 from cvfl.common.world import World, WorldParams
 from cvfl.rounds.algorithm import Algorithm, load_algorithm
@@ -31,10 +32,11 @@ from cvfl.server.outputs import RunOutputs
 
 
 def make_world(config: Config) -> World:
-    """Return the emulated world the config describes."""
+    """Return the emulated world the config describes (a SUMO-driven one for SUMO mobility)."""
+    sumo = uses_sumo(config)
     params = WorldParams(
-        scenario=config.run.scenario,
-        mobility=config.world.mobility,
+        scenario="freeway" if sumo else config.run.scenario,
+        mobility="resample" if sumo else config.world.mobility,
         resource_blocks=config.radio.resource_blocks,
         v2v_bandwidth_hz=config.radio.rb_bandwidth_hz,
         radio=RadioParams(
@@ -47,6 +49,8 @@ def make_world(config: Config) -> World:
             road_length_m=config.world.road_length_m, bs_position_m=config.world.road_length_m / 2
         ),
     )
+    if sumo:
+        return make_sumo_world(config, params)
     return World(params, config.run.vehicles, config.run.seed)
 
 
