@@ -11,7 +11,7 @@ DOC = Path(__file__).resolve().parents[1] / "docs" / "outputs.md"
 
 def _documented(heading: str) -> set[str]:
     section = DOC.read_text().split(f"## `{heading}`", 1)[1].split("\n## ", 1)[0]
-    return set(re.findall(r"^\| `([a-z_]+)` \|", section, flags=re.MULTILINE))
+    return set(re.findall(r"^\| `([a-z0-9_]+)` \|", section, flags=re.MULTILINE))
 
 
 def test_every_output_field_is_documented_and_every_documented_field_exists(tmp_path):

@@ -72,7 +72,7 @@ def make_sumo_world(config: Config, params: WorldParams):
                           "(sumo-freeway, sumo-city, world.sumo_config or world.fcd)")
     sumo_home()  # one line naming `pip install cvfl[sumo]` when SUMO is missing
     if w.fcd:
-        trace = FcdTrace(Path(w.fcd))
+        trace = FcdTrace(Path(w.fcd), w.sumo_warmup_s)
         x0, y0, x1, y1 = trace.bounds_m
         scenario = Scenario("fcd", Path(w.fcd), (((x0 + x1) / 2, (y0 + y1) / 2),),
                             float(np.hypot(x1 - x0, y1 - y0) / 2) or 1.0, 0.0)

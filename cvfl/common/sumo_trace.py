@@ -14,6 +14,7 @@ id), so frames are plain arrays sorted by number.
 
 from __future__ import annotations
 
+import gc
 import itertools
 import weakref
 from dataclasses import dataclass
@@ -125,6 +126,8 @@ class LiveSumo(Trace):
             import libsumo
         except ImportError:
             libsumo = None
+        if libsumo is not None and _libsumo_owner is not None and _libsumo_owner() is not None:
+            gc.collect()  # a finished run's world may only wait in a reference cycle
         if libsumo is not None and (_libsumo_owner is None or _libsumo_owner() is None):
             self._sim = libsumo
             _start(lambda: libsumo.start(command), config_path)
@@ -144,7 +147,7 @@ class LiveSumo(Trace):
         steps = int(round(warmup_s / self.step_s))
         for _ in range(steps):
             self._advance()
-        self.start_s = float(self._sim.simulation.getTime())
+        self.start_s = self._time_s()
 
     def _advance(self) -> None:
         self._sim.simulationStep()
@@ -161,7 +164,11 @@ class LiveSumo(Trace):
         names = sorted(results)
         numbers = [self._number(v) for v in names]
         rows = [(*results[v][position], results[v][speed], results[v][angle]) for v in names]
-        return _frame(self._sim.simulation.getTime(), numbers, rows)
+        return _frame(self._time_s(), numbers, rows)
+
+    def _time_s(self) -> float:
+        # after a step SUMO's clock reads the step's end; its FCD output labels the state with the step's start
+        return float(self._sim.simulation.getTime()) - self.step_s
 
     def close(self) -> None:
         global _libsumo_owner
@@ -189,9 +196,12 @@ def _start(start, config_path: Path) -> None:
 
 
 class FcdTrace(Trace):
-    """A recorded SUMO FCD trace (``sumo --fcd-output``), read with sumolib; empty frames after its end."""
+    """A recorded SUMO FCD trace (``sumo --fcd-output``), read with sumolib; empty frames after its end.
 
-    def __init__(self, path: Path) -> None:
+    Frame 0 is ``warmup_s`` after the trace's first timestep.
+    """
+
+    def __init__(self, path: Path, warmup_s: float = 0.0) -> None:
         super().__init__()
         sumo_home()
         import sumolib
@@ -219,6 +229,9 @@ class FcdTrace(Trace):
         # a timestep without vehicles is not in the file's parse: an empty frame on the grid
         by_slot = {int(i): _frame(t, *steps[t]) for i, t in zip(slots, times)}
         self._recorded = [by_slot.get(i) or _frame(times[0] + i * step_s, [], []) for i in range(int(slots[-1]) + 1)]
+        skip = min(int(round(warmup_s / step_s)), len(self._recorded) - 1)  # the rounds start after the warm-up
+        self._recorded = self._recorded[skip:]
+        self.start_s = self._recorded[0].time_s
         xs = np.concatenate([f.x_m for f in self._recorded])
         ys = np.concatenate([f.y_m for f in self._recorded])
         self.bounds_m = (float(xs.min()), float(ys.min()), float(xs.max()), float(ys.max()))

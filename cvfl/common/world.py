@@ -432,6 +432,9 @@ class World:
         self._elapsed_s.append(elapsed)
         return moved
 
+    def close(self) -> None:
+        """Release what the world holds: nothing here (a SUMO world stops its simulation)."""
+
     def trajectory(self, round_index: int) -> None:
         """Return the ground truth of round ``round_index`` apart from the estimates: none here.
 

@@ -196,6 +196,8 @@ def run_engine(
     except QuorumLost:
         finish("quorum lost")  # the rounds so far stay resumable (--resume) once enough vehicles are back
         raise
+    finally:
+        engine.world.close()  # a SUMO world frees its simulation (libsumo is one per process)
     return history, finish("complete")
 
 
