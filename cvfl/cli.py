@@ -303,6 +303,23 @@ def bench_simulate(
     print_key_values(f"simulation overhead: {rounds} rounds freeway {cfg.run.dataset}-{cfg.run.model}", result)
 
 
+@bench_app.command("mobility")
+def bench_mobility(
+    rounds: int = typer.Option(50, help="Rounds of the freeway runs (paper: 50)."),
+    city_vehicles: int = typer.Option(1000, help="FL vehicles of the sumo-city round timing (0: skip it)."),
+    city_rounds: int = typer.Option(3, help="Rounds of the sumo-city run."),
+    seed: int = typer.Option(0),
+    set_: opt.Set = None,
+) -> None:
+    """Time sumo-freeway against the analytic freeway (same config), and sumo-city rounds outside training."""
+    from cvfl.bench.mobility import run_mobility_bench
+
+    cfg = load_config(None, set_ or [], rounds=rounds, seed=seed)
+    result = run_mobility_bench(cfg, city_vehicles=city_vehicles, city_rounds=city_rounds)
+    print_key_values(f"SUMO mobility: {rounds} rounds sumo-freeway vs freeway, {city_vehicles} vehicles in sumo-city",
+                     result)
+
+
 @bench_app.command("launch")
 def bench_launch(
     vehicles: int = typer.Option(30, help="Vehicle processes."),
