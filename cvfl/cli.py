@@ -308,6 +308,7 @@ def bench_mobility(
     rounds: int = typer.Option(50, help="Rounds of the freeway runs (paper: 50)."),
     city_vehicles: int = typer.Option(1000, help="FL vehicles of the sumo-city round timing (0: skip it)."),
     city_rounds: int = typer.Option(3, help="Rounds of the sumo-city run."),
+    repeats: int = typer.Option(2, help="Alternating runs of each freeway world; the fastest of each counts."),
     seed: int = typer.Option(0),
     set_: opt.Set = None,
 ) -> None:
@@ -315,7 +316,7 @@ def bench_mobility(
     from cvfl.bench.mobility import run_mobility_bench
 
     cfg = load_config(None, set_ or [], rounds=rounds, seed=seed)
-    result = run_mobility_bench(cfg, city_vehicles=city_vehicles, city_rounds=city_rounds)
+    result = run_mobility_bench(cfg, city_vehicles=city_vehicles, city_rounds=city_rounds, repeats=repeats)
     print_key_values(f"SUMO mobility: {rounds} rounds sumo-freeway vs freeway, {city_vehicles} vehicles in sumo-city",
                      result)
 

@@ -60,7 +60,8 @@ def blobs_experiment(directory: Path, extra: str = "", name: str = "blobs") -> P
 
 
 def test_the_repository_has_one_file_per_result_of_section_v():
-    reproduced = {e.reproduces for e in find_experiments()}
+    # experiments beyond the paper say so: reproduces = "none: ..." (experiments/mobility.toml)
+    reproduced = {e.reproduces for e in find_experiments() if not e.reproduces.startswith("none")}
     assert reproduced == {"Fig. 3", "Fig. 4", "Fig. 5", "Fig. 6", "Tables II and III", "Table IV"}
 
 

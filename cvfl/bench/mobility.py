@@ -73,16 +73,25 @@ def _with(config: Config, **world) -> Config:
     return changed
 
 
-def run_mobility_bench(config: Config, city_vehicles: int = 1000, city_rounds: int = 3) -> dict:
-    """Return the sumo-freeway / freeway wall-time ratio and sumo-city's round seconds outside training."""
+def run_mobility_bench(config: Config, city_vehicles: int = 1000, city_rounds: int = 3, repeats: int = 2) -> dict:
+    """Return the sumo-freeway / freeway wall-time ratio and sumo-city's round seconds outside training.
+
+    The two freeway runs alternate ``repeats`` times and each keeps its fastest,
+    so load from other processes on a shared machine hits both alike.
+    """
     analytic = _with(config, run__scenario="freeway", world__mobility="resample")
     sumo = _with(config, run__scenario="sumo-freeway", world__mobility="sumo")
     prepare_run(analytic)  # the data set read once before either timing (page cache, imports)
-    analytic_s, analytic_history, _ = _timed_run(analytic)
-    sumo_s, sumo_history, _ = _timed_run(sumo)
+    analytic_runs, sumo_runs = [], []
+    for _ in range(repeats):
+        analytic_runs.append(_timed_run(analytic))
+        sumo_runs.append(_timed_run(sumo))
+    analytic_s, analytic_history, _ = min(analytic_runs, key=lambda r: r[0])
+    sumo_s, sumo_history, _ = min(sumo_runs, key=lambda r: r[0])
     result = {
         "rounds": config.run.rounds,
         "vehicles": config.run.vehicles,
+        "repeats": repeats,
         "freeway_s": analytic_s,
         "sumo_freeway_s": sumo_s,
         "ratio": sumo_s / analytic_s,

@@ -38,6 +38,14 @@ RUN_METRICS: dict[str, tuple[str, str]] = {
     "n_members": ("members per round", "vehicles"),
     "n_lost": ("lost updates per round", "vehicles"),
     "final_n_model_versions": ("model versions at the end", "count"),
+    # SUMO mobility (docs/mobility.md): per-round means
+    "n_lost_trajectory": ("updates lost to the real trajectory per round", "vehicles"),
+    "n_lost_handover": ("uploads lost to a handover per round", "vehicles"),
+    "n_vehicles_left": ("fleet vehicles leaving the network per round", "vehicles"),
+    "standing_time_error_mean_s": ("mean |error| of the standing-time estimate", "s"),
+    "standing_time_error_p90_s": ("90th percentile |error| of the standing-time estimate", "s"),
+    "link_lifetime_error_mean_s": ("mean |error| of the link-lifetime estimate", "s"),
+    "link_lifetime_error_p90_s": ("90th percentile |error| of the link-lifetime estimate", "s"),
 }
 
 #: Per-round curves: name → (axis label with unit, scale).
@@ -48,6 +56,7 @@ CURVE_METRICS: dict[str, tuple[str, float]] = {
     "n_participants": ("participants (vehicles)", 1.0),
     "n_cluster_heads": ("cluster-heads (vehicles)", 1.0),
     "n_model_versions": ("model versions (count)", 1.0),
+    "n_lost_trajectory": ("lost to the real trajectory (vehicles)", 1.0),
 }
 
 #: A value over seeds: (mean, sample std, number of seeds).
@@ -86,6 +95,8 @@ def run_metric(run: Run, metric: str) -> float:
         return float(last["n_model_versions"])
     if metric in ("n_participants", "n_cluster_heads", "n_members", "n_lost"):
         return float(np.mean([m[metric] for m in _training_rounds(run.metrics)]))
+    if metric in RUN_METRICS:  # the mobility metrics: mean over every round (0 in the analytic worlds)
+        return float(np.mean([m.get(metric, 0.0) for m in run.metrics]))
     raise KeyError(f"unknown metric {metric!r}; known: {', '.join(RUN_METRICS)}")
 
 
