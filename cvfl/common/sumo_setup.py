@@ -93,6 +93,7 @@ def make_sumo_world(config: Config, params: WorldParams):
                       round_deadline_s=config.radio.round_deadline_s or None)
     try:
         world.placement(0)  # draws the fleet now: too few vehicles fails before any training
+        world.look_ahead()  # start-up, like the warm-up: later rounds step SUMO only by their own length
         return world
     except ValueError as exc:
         trace.close()

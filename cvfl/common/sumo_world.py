@@ -192,6 +192,10 @@ class SumoWorld:
         self._rounds.append(record)
         return record
 
+    def look_ahead(self) -> None:
+        """Simulate round 1's look-ahead now, with the warm-up, so no round pays the whole horizon at once."""
+        self.trace.frame(self._round(0, 0.0).frame_index + self._horizon_steps)
+
     def churn(self, round_index: int) -> tuple[int, int]:
         """Return (joined, left) at the start of round ``round_index`` (built before)."""
         record = self._rounds[round_index]
