@@ -153,3 +153,20 @@ def test_without_sumo_a_sumo_scenario_says_how_to_install_it():
     assert "pip install cvfl[sumo]" in result.stderr + result.stdout
     assert "Traceback" not in result.stderr
     assert INSTALL_HINT.startswith("SUMO is not installed")
+
+
+def test_a_restored_engine_continues_the_same_trajectories():
+    from cvfl.simulation import build_simulation
+
+    config = _freeway("world.road_length_m=600", "training.batch_seconds=0.3", rounds=4, seed=3)
+    whole, _ = run_simulation(config)
+    first, _ = build_simulation(config)
+    feedback = first.fleet.feedback(1, first.state.versions)
+    for round_index in (1, 2):
+        _, feedback = first.step(round_index, feedback)
+    checkpoint = first.checkpoint()
+    first.world.close()
+    second, _ = build_simulation(config)
+    resumed = second.run(first_round=second.restore(checkpoint))
+    second.world.close()
+    assert [strip_timing(m) for m in resumed] == [strip_timing(m) for m in whole[2:]]
