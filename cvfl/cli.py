@@ -189,6 +189,18 @@ def plot(
     out_console.print(f"wrote {plot_runs(run_dirs, out)}")
 
 
+@app.command("plot-round")
+def plot_round_command(
+    run_dir: Path = typer.Argument(..., help="The output directory of a run."),
+    round_: int = typer.Option(1, "--round", help="The round to draw, from 1."),
+    out: Path = typer.Option(Path("runs/round.png"), help="The PNG to write."),
+) -> None:
+    """Draw one round: vehicles, cluster-heads, clusters and cells (SUMO worlds: with their traffic), as a PNG."""
+    from cvfl.round_plot import plot_round
+
+    out_console.print(f"wrote {plot_round(run_dir, round_, out)}")
+
+
 @app.command()
 def certs(
     directory: Path = typer.Argument(..., help="The PKI directory (created with mode 0700 if missing)."),

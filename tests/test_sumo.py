@@ -170,3 +170,15 @@ def test_a_restored_engine_continues_the_same_trajectories():
     resumed = second.run(first_round=second.restore(checkpoint))
     second.world.close()
     assert [strip_timing(m) for m in resumed] == [strip_timing(m) for m in whole[2:]]
+
+
+@pytest.mark.parametrize("scenario", ["freeway", "sumo-freeway"])
+def test_a_round_is_drawn_from_the_rebuilt_world(tmp_path, scenario):
+    from cvfl.common.errors import CvflError
+    from cvfl.round_plot import plot_round
+
+    history, _ = run_simulation(blobs_config(rounds=2, seed=1, scenario=scenario), tmp_path / "run")
+    png = plot_round(tmp_path / "run", 2, tmp_path / "round.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(CvflError, match="rounds 1..2"):
+        plot_round(tmp_path / "run", 3, tmp_path / "bad.png")

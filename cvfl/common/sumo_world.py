@@ -196,6 +196,11 @@ class SumoWorld:
         """Simulate round 1's look-ahead now, with the warm-up, so no round pays the whole horizon at once."""
         self.trace.frame(self._round(0, 0.0).frame_index + self._horizon_steps)
 
+    def traffic(self, round_index: int) -> tuple[np.ndarray, np.ndarray]:
+        """Return (x, y) of every SUMO vehicle, fleet or not, at round ``round_index``'s start (built before)."""
+        frame = self.trace.frame(self._rounds[round_index].frame_index)
+        return frame.x_m, frame.y_m
+
     def churn(self, round_index: int) -> tuple[int, int]:
         """Return (joined, left) at the start of round ``round_index`` (built before)."""
         record = self._rounds[round_index]
