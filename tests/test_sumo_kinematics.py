@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from cvfl.common.channel import link_lifetime_s, standing_time_s
-from cvfl.common.kinematics import disc_exit_time_s, first_break_s, link_lifetime_xy_s, nearest_cell
+from cvfl.common.kinematics import disc_exit_time_s, first_break_s, handover_time_s, link_lifetime_xy_s, nearest_cell
 from cvfl.rounds.delivery import MOBILITY_METRICS, deliver
 from cvfl.rounds.messages import RoundPlan, VehiclePlan
 
@@ -36,6 +36,17 @@ def test_planar_edge_cases_outside_standing_still_and_crossing():
     assert link_lifetime_xy_s(0.0, 0.0, 0.0, 0.0, 300.0) == np.inf
     # perpendicular motion: leaves the 300 m disc at sqrt(300² − 100²) / 10
     assert link_lifetime_xy_s(100.0, 0.0, 0.0, 10.0, 300.0) == pytest.approx(np.sqrt(300**2 - 100**2) / 10)
+
+
+def test_the_handover_estimate_is_the_crossing_of_the_bisector():
+    cells = np.array([[0.0, 0.0], [1000.0, 0.0], [0.0, 1000.0]])
+    # from x = 100 at 10 m/s towards +x: the bisector with cell 1 at x = 500, 40 s later; never nearer cell 2
+    assert handover_time_s(np.array([100.0]), np.array([0.0]), np.array([10.0]), np.array([0.0]),
+                           np.array([0]), cells)[0] == pytest.approx(40.0)
+    assert handover_time_s(np.array([100.0]), np.array([0.0]), np.array([-10.0]), np.array([0.0]),
+                           np.array([0]), cells)[0] == np.inf
+    assert handover_time_s(np.array([100.0]), np.array([0.0]), np.array([10.0]), np.array([0.0]),
+                           np.array([0]), cells[:1])[0] == np.inf  # one cell: no handover
 
 
 def test_first_break_and_nearest_cell():

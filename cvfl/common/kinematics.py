@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-__all__ = ["disc_exit_time_s", "link_lifetime_xy_s", "first_break_s", "nearest_cell"]
+__all__ = ["disc_exit_time_s", "handover_time_s", "link_lifetime_xy_s", "first_break_s", "nearest_cell"]
 
 
 def _later_root(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -39,6 +39,25 @@ def disc_exit_time_s(x_m: ArrayLike, y_m: ArrayLike, vx_mps: ArrayLike, vy_mps: 
     root = _later_root(np.where(a > 0, a, 1.0), dx * vx + dy * vy, dx * dx + dy * dy - radius_m * radius_m)
     exit_s = np.where(a > 0, np.maximum(root, 0.0), np.inf)
     return np.where(inside, exit_s, 0.0)
+
+
+def handover_time_s(x_m: ArrayLike, y_m: ArrayLike, vx_mps: ArrayLike, vy_mps: ArrayLike, serving: ArrayLike,
+                    cells_m: np.ndarray) -> np.ndarray:
+    """Return the time until another gNodeB becomes nearer than the serving one, at constant velocity (inf: never).
+
+    With cells c_s (serving) and c_j, |p + v t − c_j|² − |p + v t − c_s|² falls
+    linearly in t; it reaches 0 at (|p − c_j|² − |p − c_s|²) / (2 v · (c_j − c_s))
+    when v · (c_j − c_s) > 0.
+    """
+    x, y = np.asarray(x_m, dtype=float), np.asarray(y_m, dtype=float)
+    vx, vy = np.asarray(vx_mps, dtype=float), np.asarray(vy_mps, dtype=float)
+    own = cells_m[np.asarray(serving, dtype=np.int64)]
+    gap = ((x[:, None] - cells_m[:, 0]) ** 2 + (y[:, None] - cells_m[:, 1]) ** 2
+           - ((x - own[:, 0]) ** 2 + (y - own[:, 1]) ** 2)[:, None])
+    closing = vx[:, None] * (cells_m[:, 0] - own[:, 0][:, None]) + vy[:, None] * (cells_m[:, 1] - own[:, 1][:, None])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        times = np.where(closing > 0, np.maximum(gap, 0.0) / (2 * closing), np.inf)
+    return times.min(axis=1) if cells_m.shape[0] else np.full(x.shape, np.inf)
 
 
 def link_lifetime_xy_s(dx_m: ArrayLike, dy_m: ArrayLike, dvx_mps: ArrayLike, dvy_mps: ArrayLike,

@@ -31,7 +31,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from cvfl.common.kinematics import disc_exit_time_s, first_break_s, link_lifetime_xy_s, nearest_cell
+from cvfl.common.kinematics import disc_exit_time_s, first_break_s, handover_time_s, link_lifetime_xy_s, nearest_cell
 from cvfl.common.mobility import PARKED_LANE, Placement
 from cvfl.common.seeding import rng
 from cvfl.common.sumo_trace import Frame, Trace, velocity_xy_mps
@@ -236,8 +236,11 @@ class SumoWorld:
         covered = present & (distance <= self.cell_radius_m)
         serving = np.where(present, serving, -1)
         cell = self.gnodebs_m[np.maximum(serving, 0)]
-        # eq. 5 in the plane: time to leave the serving cell at the current velocity
-        standing = np.where(covered, disc_exit_time_s(x, y, vx, vy, cell[:, 0], cell[:, 1], self.cell_radius_m), 0.0)
+        # eq. 5 in the plane: time to leave the serving cell at the current velocity (its disc, or a nearer gNodeB)
+        in_disc_s = disc_exit_time_s(x, y, vx, vy, cell[:, 0], cell[:, 1], self.cell_radius_m)
+        until_handover_s = handover_time_s(np.nan_to_num(x), np.nan_to_num(y), np.nan_to_num(vx), np.nan_to_num(vy),
+                                           np.maximum(serving, 0), self.gnodebs_m)
+        standing = np.where(covered, np.minimum(in_disc_s, until_handover_s), 0.0)
         params = self._params
         radio = params.radio
         v2i = v2i_rates_bps(np.nan_to_num(x), np.nan_to_num(y), self._rng(round_index, _PURPOSE_V2I_SHADOWING),
