@@ -41,15 +41,8 @@ from cvfl.common.mobility import (
 )
 
 __all__ = [
-    "SCENARIOS",
-    "MOBILITY_MODES",
-    "WorldParams",
-    "RoundState",
-    "V2VLinks",
-    "World",
-    "v2v_pairs_within_range",
-    "v2i_rates_bps",
-    "v2v_links",
+    "SCENARIOS", "MOBILITY_MODES", "WorldParams", "RoundState", "V2VLinks",
+    "World", "v2v_pairs_within_range", "v2i_rates_bps", "v2v_links",
 ]
 
 
@@ -436,13 +429,7 @@ class World:
         """Release what the world holds: nothing here (a SUMO world stops its simulation)."""
 
     def trajectory(self, round_index: int) -> None:
-        """Return the ground truth of round ``round_index`` apart from the estimates: none here.
-
-        Constant velocity is this world's truth, so the estimates a plan is made
-        on decide its delivery (:func:`cvfl.rounds.delivery.deliver` leaves it
-        unchanged). The SUMO world returns its trajectories'
-        (:class:`~cvfl.common.sumo_world.Trajectory`).
-        """
+        """Return None: constant velocity is this world's truth, so delivery follows the plan's estimates."""
         return None
 
     def _standing_time_s(self, placement: Placement) -> np.ndarray:
