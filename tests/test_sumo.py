@@ -86,13 +86,32 @@ def test_vehicles_leaving_mid_round_are_lost_replaced_and_never_crash_a_round():
     assert all(m["n_lost"] >= m["n_lost_trajectory"] - m["n_members"] for m in history)
 
 
-def test_a_handover_mid_upload_is_lost_unless_forwarded():
-    cells = ("world.gnodebs=950,13; 1050,13", "world.cell_radius_m=1000", "training.batch_seconds=0.5")
-    dropped, _ = run_simulation(_freeway(*cells, vehicles=20, rounds=6, seed=2))
-    forwarded, _ = run_simulation(_freeway(*cells, "radio.handover=forward", vehicles=20, rounds=6, seed=2))
-    assert sum(m["n_lost_handover"] for m in dropped) > 0 and sum(m["n_forwarded"] for m in dropped) == 0
-    assert sum(m["n_forwarded"] for m in forwarded) > 0 and sum(m["n_lost_handover"] for m in forwarded) == 0
-    assert sum(m["n_participants"] for m in forwarded) > sum(m["n_participants"] for m in dropped)
+def _fcd_faster_than_it_says(path, vehicles=16, steps=80, step_s=0.5, speed_mps=50.0):
+    """Write an FCD trace whose vehicles report 1 m/s east but really drive ``speed_mps`` east, side by side."""
+    rows = ["<fcd-export>"]
+    for t in range(steps):
+        rows.append(f'<timestep time="{t * step_s:.2f}">')
+        for k in range(vehicles):
+            x = 300.0 + 10.0 * k + speed_mps * step_s * t
+            rows.append(f'<vehicle id="v{k}" x="{x:.2f}" y="{(k % 3) * 4.0:.2f}" angle="90.00" speed="1.00"/>')
+        rows.append("</timestep>")
+    rows.append("</fcd-export>")
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
+def test_a_handover_mid_upload_is_lost_unless_forwarded(tmp_path):
+    # the MEC sees 1 m/s, so it expects the vehicles near its cell for minutes; really they cross
+    # into the next cell (the bisector at x = 500 m) within seconds, mid-upload
+    fcd = _fcd_faster_than_it_says(tmp_path / "fast.xml")
+    cells = (f"world.fcd={fcd}", "world.gnodebs=0,0; 1000,0", "world.cell_radius_m=2000", "training.batch_seconds=0.5")
+    dropped, _ = run_simulation(_freeway(*cells, vehicles=12, rounds=2, seed=2))
+    forwarded, _ = run_simulation(_freeway(*cells, "radio.handover=forward", vehicles=12, rounds=2, seed=2))
+    assert dropped[0]["n_lost_handover"] > 0 and dropped[0]["n_forwarded"] == 0
+    assert dropped[0]["n_lost_trajectory"] >= dropped[0]["n_lost_handover"]
+    assert forwarded[0]["n_forwarded"] > 0 and forwarded[0]["n_lost_handover"] == 0
+    assert forwarded[0]["n_participants"] > dropped[0]["n_participants"]
+    assert dropped[0]["standing_time_error_mean_s"] > 10  # 1 m/s said, 50 m/s driven
 
 
 def test_the_analytic_world_reports_no_mobility_errors():
@@ -143,10 +162,10 @@ def test_a_users_own_sumocfg_runs():
     assert summary["status"] == "complete"
 
 
-def test_without_sumo_a_sumo_scenario_says_how_to_install_it():
+def test_without_sumo_a_sumo_scenario_says_how_to_install_it(tmp_path):
     code = ("import sys; sys.modules['sumo'] = None\n"
             "from cvfl.cli import main\n"
-            "sys.argv = ['cvfl', 'simulate', '--scenario', 'sumo-freeway', '--rounds', '1']\n"
+            f"sys.argv = ['cvfl', 'simulate', '--scenario', 'sumo-freeway', '--rounds', '1', '--out', {str(tmp_path / 'run')!r}]\n"
             "main()\n")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode != 0
