@@ -76,16 +76,17 @@ def _with(config: Config, **world) -> Config:
 def run_mobility_bench(config: Config, city_vehicles: int = 1000, city_rounds: int = 3, repeats: int = 2) -> dict:
     """Return the sumo-freeway / freeway wall-time ratio and sumo-city's round seconds outside training.
 
-    The two freeway runs alternate ``repeats`` times and each keeps its fastest,
-    so load from other processes on a shared machine hits both alike.
+    The two freeway runs alternate ``repeats`` times, swapping which goes first, and
+    each keeps its fastest, so load from other processes on a shared machine and
+    warm-up effects hit both alike.
     """
     analytic = _with(config, run__scenario="freeway", world__mobility="resample")
     sumo = _with(config, run__scenario="sumo-freeway", world__mobility="sumo")
     prepare_run(analytic)  # the data set read once before either timing (page cache, imports)
     analytic_runs, sumo_runs = [], []
-    for _ in range(repeats):
-        analytic_runs.append(_timed_run(analytic))
-        sumo_runs.append(_timed_run(sumo))
+    for repeat in range(repeats):  # A B, B A, ...: neither world always goes first
+        for world in ((analytic, sumo) if repeat % 2 == 0 else (sumo, analytic)):
+            (analytic_runs if world is analytic else sumo_runs).append(_timed_run(world))
     analytic_s, analytic_history, _ = min(analytic_runs, key=lambda r: r[0])
     sumo_s, sumo_history, _ = min(sumo_runs, key=lambda r: r[0])
     result = {
