@@ -189,6 +189,18 @@ def plot(
     out_console.print(f"wrote {plot_runs(run_dirs, out)}")
 
 
+@app.command("plot-round")
+def plot_round_command(
+    run_dir: Path = typer.Argument(..., help="The output directory of a run."),
+    round_: int = typer.Option(1, "--round", help="The round to draw, from 1."),
+    out: Path = typer.Option(Path("runs/round.png"), help="The PNG to write."),
+) -> None:
+    """Draw one round: vehicles, cluster-heads, clusters and cells (SUMO worlds: with their traffic), as a PNG."""
+    from cvfl.round_plot import plot_round
+
+    out_console.print(f"wrote {plot_round(run_dir, round_, out)}")
+
+
 @app.command()
 def certs(
     directory: Path = typer.Argument(..., help="The PKI directory (created with mode 0700 if missing)."),
@@ -301,6 +313,24 @@ def bench_simulate(
     cfg = load_config(None, set_ or [], rounds=rounds, seed=seed)
     result = run_overhead_bench(cfg)
     print_key_values(f"simulation overhead: {rounds} rounds freeway {cfg.run.dataset}-{cfg.run.model}", result)
+
+
+@bench_app.command("mobility")
+def bench_mobility(
+    rounds: int = typer.Option(50, help="Rounds of the freeway runs (paper: 50)."),
+    city_vehicles: int = typer.Option(1000, help="FL vehicles of the sumo-city round timing (0: skip it)."),
+    city_rounds: int = typer.Option(3, help="Rounds of the sumo-city run."),
+    repeats: int = typer.Option(2, help="Alternating runs of each freeway world; the fastest of each counts."),
+    seed: int = typer.Option(0),
+    set_: opt.Set = None,
+) -> None:
+    """Time sumo-freeway against the analytic freeway (same config), and sumo-city rounds outside training."""
+    from cvfl.bench.mobility import run_mobility_bench
+
+    cfg = load_config(None, set_ or [], rounds=rounds, seed=seed)
+    result = run_mobility_bench(cfg, city_vehicles=city_vehicles, city_rounds=city_rounds, repeats=repeats)
+    print_key_values(f"SUMO mobility: {rounds} rounds sumo-freeway vs freeway, {city_vehicles} vehicles in sumo-city",
+                     result)
 
 
 @bench_app.command("launch")

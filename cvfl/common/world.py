@@ -41,15 +41,8 @@ from cvfl.common.mobility import (
 )
 
 __all__ = [
-    "SCENARIOS",
-    "MOBILITY_MODES",
-    "WorldParams",
-    "RoundState",
-    "V2VLinks",
-    "World",
-    "v2v_pairs_within_range",
-    "v2i_rates_bps",
-    "v2v_links",
+    "SCENARIOS", "MOBILITY_MODES", "WorldParams", "RoundState", "V2VLinks",
+    "World", "v2v_pairs_within_range", "v2i_rates_bps", "v2v_links",
 ]
 
 
@@ -431,6 +424,13 @@ class World:
         self._placements.append(moved)
         self._elapsed_s.append(elapsed)
         return moved
+
+    def close(self) -> None:
+        """Release what the world holds: nothing here (a SUMO world stops its simulation)."""
+
+    def trajectory(self, round_index: int) -> None:
+        """Return None: constant velocity is this world's truth, so delivery follows the plan's estimates."""
+        return None
 
     def _standing_time_s(self, placement: Placement) -> np.ndarray:
         return standing_time_s(placement.x_m, placement.velocity_mps, self._params.freeway.road_length_m)
