@@ -349,6 +349,23 @@ def test_finished_runs_are_skipped_and_half_written_or_changed_ones_redone(tmp_p
     assert len((longer[0].out_dir / "metrics.jsonl").read_text().splitlines()) == 3
 
 
+def test_a_second_sweep_on_the_same_out_fails_a_live_run_and_leaves_it_intact(tmp_path):
+    import fcntl
+
+    experiment = load_experiment(blobs_experiment(tmp_path))
+    runs = expand([experiment], seeds=[1], out=tmp_path / "out").runs
+    run_experiments(runs[:1])
+    live = runs[0].out_dir
+    before = {p.name: p.read_bytes() for p in live.iterdir() if p.is_file() and p.name != ".lock"}
+    with open(live / ".lock", "a+") as held:  # the run is live in another sweep: it holds the directory's lock
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        (live / "summary.json").unlink()  # ... and has not finished, so this sweep would redo it
+        report = run_experiments(runs[:1])
+    assert [o.run.label for o in report.failed] == [runs[0].label] and "in use" in report.failed[0].error
+    assert (live / "metrics.jsonl").read_bytes() == before["metrics.jsonl"]  # the live run's outputs are untouched
+    assert (live / "config.toml").read_bytes() == before["config.toml"]
+
+
 def test_a_failing_run_is_reported_with_its_config_and_the_others_finish(tmp_path):
     extra = """
         [[variant]]

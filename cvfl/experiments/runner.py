@@ -71,18 +71,23 @@ def write_error(run: RunSpec, text: str) -> None:
 
 
 def execute_run(run: RunSpec) -> RunOutcome:
-    """Return the outcome of running ``run`` into its directory (cleared first); never raises."""
+    """Return the outcome of running ``run`` into its directory (cleared first); never raises.
+
+    A simulation run clears its directory only once it holds the directory's lock, so a
+    second sweep on the same ``--out`` fails that run instead of destroying a live one.
+    """
     started = time.perf_counter()
     try:
-        if run.out_dir.exists():
-            shutil.rmtree(run.out_dir)
-        run.out_dir.mkdir(parents=True)
         if run.kind == "matching-bench":
+            if run.out_dir.exists():
+                shutil.rmtree(run.out_dir)
+            run.out_dir.mkdir(parents=True)
             summary = _execute_bench(run)
         else:
             from cvfl.simulation import run_simulation
 
-            _, summary = run_simulation(run.config(), run.out_dir)
+            _, summary = run_simulation(run.config(), run.out_dir, mode="force")
+            (run.out_dir / "error.txt").unlink(missing_ok=True)  # an earlier attempt's
     except Exception as exc:  # noqa: BLE001 - one failed run must not stop the others
         error = f"{type(exc).__name__}: {exc}"
         write_error(run, f"{run.label}\n{error}\n\noverrides:\n" + "\n".join(run.overrides or
