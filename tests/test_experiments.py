@@ -66,6 +66,9 @@ def test_the_repository_has_one_file_per_result_of_section_v():
     assert {r for r in reproduced if r not in section_v} <= {"not in the paper"}  # the rest say so
 
 
+MAX_SMOKE_RUNS = 16
+
+
 @pytest.mark.slow
 @pytest.mark.fmnist
 @pytest.mark.parametrize("path", EXPERIMENT_FILES, ids=[p.stem for p in EXPERIMENT_FILES])
@@ -73,10 +76,13 @@ def test_every_experiment_file_parses_and_runs(path, tmp_path):
     experiment = load_experiment(path)
     expansion = expand([experiment], seeds=[1], out=tmp_path, rounds=2, max_vehicles=50)
     write_manifests([experiment], expansion, tmp_path)
-    report = run_experiments(expansion.runs)
+    # a sweep of many configurations (robustness: 133) runs an even sample of them, first and last included
+    n = len(expansion.runs)
+    runs = [expansion.runs[i] for i in sorted(set(range(0, n, max(1, -(-n // MAX_SMOKE_RUNS)))) | {n - 1})]
+    report = run_experiments(runs)
     assert not report.failed, [(o.run.label, o.error) for o in report.failed]
-    assert len(report.ran) == len(expansion.runs) > 0
-    for run in expansion.runs:
+    assert len(report.ran) == len(runs) > 0
+    for run in runs:
         assert run_status(run) == "done"
         outputs = {"summary.json", "rows.json"} if run.kind == "matching-bench" else {"summary.json", "metrics.jsonl", "config.toml"}
         assert outputs <= {p.name for p in run.out_dir.iterdir()}
