@@ -422,7 +422,9 @@ def test_list_shows_name_what_it_reproduces_and_configurations():
     result = run_cli("experiment", "list", env={"COLUMNS": "200", **_env()})
     assert result.returncode == 0, result.stderr
     for experiment in find_experiments():
-        line = next(line for line in result.stdout.splitlines() if experiment.name in line)
+        # its row: the name in the first column (a name may also stand in another's title: "mobility")
+        line = next(line for line in result.stdout.splitlines()
+                    if [cell.strip() for cell in line.split("│")[1:2]] == [experiment.name])
         assert experiment.reproduces in line and f" {experiment.n_configurations} " in line
 
 

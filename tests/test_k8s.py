@@ -19,6 +19,7 @@ import os
 import re
 import shlex
 import shutil
+import signal
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -435,7 +436,9 @@ def test_a_deleted_pod_stops_its_program_at_once():
     # the programs, once imported, still stop on SIGINT (KeyboardInterrupt: `cvfl-server: interrupted`)
     code = ("import signal, cvfl.server.cli, cvfl.vehicle.cli; "
             "print(signal.getsignal(signal.SIGINT) is signal.default_int_handler, signal.getsignal(signal.SIGTERM) == signal.SIG_DFL)")
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
+    # as a container's PID 1 starts: SIGINT at its default (a shell's background job would inherit it ignored)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT,
+                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     assert done.stdout.split() == ["True", "True"]
 
 
