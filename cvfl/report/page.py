@@ -139,6 +139,20 @@ def setup_line(data: ExperimentData) -> str:
     return text + "."
 
 
+def run_commands(experiments: Sequence[ExperimentData], log: list[dict], root: str | Path) -> list[str]:
+    """Return the `cvfl experiment run` commands behind the page: for each experiment the last logged one that
+    ran it, else the command that runs it with as many seeds as its runs have (each command once)."""
+    commands: list[str] = []
+    for data in experiments:
+        command = next((line["command"] for line in reversed(log) if data.name in line.get("experiments", ())), None)
+        if command is None:
+            seeds = max((len(runs) for runs in data.runs.values()), default=1)
+            command = f"cvfl experiment run {data.name} --seeds {seeds} --jobs 2 --out {root}"
+        if command not in commands:
+            commands.append(command)
+    return commands
+
+
 def render_page(experiments: list[ExperimentData], figures: dict[str, str], command: str, log: list[dict]) -> str:
     """Return the markdown results page for ``experiments`` with their figures (name → relative path)."""
     parts = ["# Results: the paper's Section V reproduced with cvfl", PAGE_INTRO,
@@ -188,8 +202,8 @@ def build_report(inputs: Sequence[str | Path], out: str | Path) -> ReportResult:
         written.append(path)
         relative[data.name] = f"figures/{path.name}"
     log = _read_log(inputs)
-    runs_command = log[-1]["command"] if log else "cvfl experiment run all --out OUT"
-    command = f"{runs_command} && cvfl report {' '.join(str(p) for p in inputs)} --out {out}"
+    command = "\n".join([*run_commands(experiments, log, inputs[0] if inputs else "OUT"),
+                         f"cvfl report {' '.join(str(p) for p in inputs)} --out {out}"])
     page = out / "results.md"
     page.write_text(render_page(experiments, relative, command, log))
     return ReportResult(page, written, [d.name for d in experiments])
