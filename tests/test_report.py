@@ -400,7 +400,7 @@ def test_build_report_writes_every_figure_and_a_page_with_the_regenerating_comma
     assert sorted(p.name for p in result.figures) == ["figx.png", "tablex.png", "tabley.png"]
     assert all(p.stat().st_size > 10_000 for p in result.figures)
     page = result.page.read_text()
-    assert "cvfl experiment run all --seeds 3 --jobs 2 --out runs/paper && cvfl report" in page
+    assert "cvfl experiment run all --seeds 3 --jobs 2 --out runs/paper\ncvfl report" in page
     assert "10.0 min in all" in page
     assert "![Fig. X: parking lot](figures/figx.png)" in page
     assert "**Not run on this machine**" in page and "MNIST not found" in page

@@ -144,7 +144,9 @@ def run_commands(experiments: Sequence[ExperimentData], log: list[dict], root: s
     ran it, else the command that runs it with as many seeds as its runs have (each command once)."""
     commands: list[str] = []
     for data in experiments:
-        command = next((line["command"] for line in reversed(log) if data.name in line.get("experiments", ())), None)
+        # a log line that names no experiments (older logs) ran them all
+        command = next((line["command"] for line in reversed(log)
+                        if data.name in line.get("experiments", (data.name,))), None)
         if command is None:
             seeds = max((len(runs) for runs in data.runs.values()), default=1)
             command = f"cvfl experiment run {data.name} --seeds {seeds} --jobs 2 --out {root}"
