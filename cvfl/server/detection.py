@@ -10,7 +10,7 @@ they were judged. Both are scored against the attackers the seed drew
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 
 from cvfl.common.attacks import run_attackers
 from cvfl.common.config import Config
@@ -50,6 +50,28 @@ def detection(history: Sequence[dict], attackers: frozenset[int], kind: str = "s
             "detection_recall": hits / poisoned if poisoned else None}
 
 
+def round_verdicts(uploads: Iterable[tuple[int, Sequence[int]]], rejected: Iterable[int],
+                   left_out: Iterable[int]) -> Iterator[tuple[int, bool]]:
+    """Yield (vehicle, judged against) for each verdict of a round: each received upload's sender (against when
+    the MEC rejected it), each member its head kept, and each member its head left out (against).
+
+    ``uploads`` are (sender, contributors) pairs, sender first among its contributors; a
+    member of an aggregate the MEC rejected is not judged by that.
+    """
+    rejected = set(rejected)
+    for sender, contributors in uploads:
+        yield sender, sender in rejected
+        for k in contributors[1:]:
+            yield k, False
+    for k in left_out:
+        yield k, True
+
+
+def on_record(judged: Mapping[int, int], against: Mapping[int, int], rate: float) -> set[int]:
+    """Return the vehicles judged at least twice and judged against in at least ``rate`` of those times."""
+    return {k for k, n in judged.items() if n >= 2 and against.get(k, 0) >= rate * n}
+
+
 def suspects(history: Sequence[dict], rate: float = SUSPECT_RATE) -> frozenset[int]:
     """Return the vehicles the run's verdicts name: judged at least twice and against in ≥ ``rate`` of them,
     or capped in ≥ ``rate`` of the rounds.
@@ -59,16 +81,11 @@ def suspects(history: Sequence[dict], rate: float = SUSPECT_RATE) -> frozenset[i
     """
     judged, against, capped = Counter(), Counter(), Counter()
     for m in history:
-        rejected = set(m.get("rejected_ids", ()))
-        for sender, contributors in m["uploads"]:
-            judged[sender] += 1
-            against[sender] += sender in rejected
-            judged.update(contributors[1:])
-        judged.update(m.get("head_rejected_ids", ()))
-        against.update(m.get("head_rejected_ids", ()))
+        for k, bad in round_verdicts(m["uploads"], m.get("rejected_ids", ()), m.get("head_rejected_ids", ())):
+            judged[k] += 1
+            against[k] += bad
         capped.update(m.get("capped_ids", ()))
-    named = {k for k, n in judged.items() if n >= 2 and against[k] >= rate * n}
-    return frozenset(named | {k for k, n in capped.items() if n >= rate * len(history)})
+    return frozenset(on_record(judged, against, rate) | {k for k, n in capped.items() if n >= rate * len(history)})
 
 
 def detection_scores(history: Sequence[dict], config: Config) -> dict:

@@ -28,6 +28,7 @@ from cvfl.rounds.timeline import slotted_direct_uploads, transfer_s
 from cvfl.server import clustering, matching, scheduling
 from cvfl.server.algorithms.tiers import head_aggregate, mec_apply
 from cvfl.server.booking import book_uploads
+from cvfl.server.detection import on_record, round_verdicts
 
 
 @dataclass(frozen=True)
@@ -232,22 +233,20 @@ class Cvfl:
         or in at least ``aggregation.quarantine_rate`` of their (two or more) verdicts so far."""
         rounds, rate = self.config.aggregation.quarantine_rounds, self.config.aggregation.quarantine_rate
         streak = {k for k, n in enumerate(state.rejection_streaks) if rounds and n >= rounds}
-        record = {k for k, (n, bad) in enumerate(zip(state.verdicts, state.verdicts_against))
-                  if rate and n >= 2 and bad >= rate * n}
+        record = on_record(dict(enumerate(state.verdicts)), dict(enumerate(state.verdicts_against)), rate) \
+            if rate else set()
         return frozenset(streak | record)
 
     def _verdicts(self, state: CvflState, outcome: RoundOutcome,
                   rejected: Sequence[int]) -> tuple[tuple[int, ...], tuple[int, ...]]:
-        """Return each vehicle's verdict counts after this round (as cvfl.server.detection.suspects counts them):
-        judged as a sender, or as a member its head kept or left out; against when rejected."""
+        """Return each vehicle's verdict counts after this round, as the suspects of a run are counted
+        (:func:`cvfl.server.detection.round_verdicts`)."""
         judged = list(state.verdicts or (0,) * self.config.run.vehicles)
         against = list(state.verdicts_against or (0,) * self.config.run.vehicles)
-        for r in outcome.received:
-            for k in (*r.contributors, *r.rejected_members):
-                judged[k] += 1
-            against[r.sender_id] += r.sender_id in rejected
-            for k in r.rejected_members:
-                against[k] += 1
+        uploads = [(r.sender_id, r.contributors) for r in outcome.received]
+        for k, bad in round_verdicts(uploads, rejected, [k for r in outcome.received for k in r.rejected_members]):
+            judged[k] += 1
+            against[k] += bad
         return tuple(judged), tuple(against)
 
     def _streaks(self, state: CvflState, outcome: RoundOutcome, rejected: Sequence[int]) -> tuple[int, ...]:
