@@ -67,8 +67,7 @@ class LocalFleet:
                 # each update weighted by its vehicle's bounded claim, as the plan says
                 cluster = aggregate_cluster(self.algorithm, [reweighted(update, p.weight)]
                                             + [reweighted(members[m], by_id[m].weight) for m in accepted])
-                left_out = tuple(accepted[i - 1] for i in cluster.rejected)
-                kept = tuple(m for m in accepted if m not in left_out)
+                kept, left_out = cluster.split(accepted)
                 losses = {p.vehicle_id: loss} | {m: trained[m][1] for m in p.members}
                 uploads[p.vehicle_id] = Upload(p.vehicle_id, cluster.update, (p.vehicle_id, *kept), losses, left_out)
         return settle(plan, uploads)

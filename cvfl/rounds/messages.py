@@ -99,6 +99,11 @@ class ClusterAggregate:
     update: Update
     rejected: tuple[int, ...] = ()
 
+    def split(self, members: Sequence[int]) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """Return (kept, left out) of the member ids whose updates followed the head's own, in that order."""
+        left_out = tuple(members[i - 1] for i in self.rejected)
+        return tuple(m for m in members if m not in left_out), left_out
+
 
 @dataclass(frozen=True)
 class Received:

@@ -256,8 +256,7 @@ class VehicleSession:
             weight = {slot.vehicle_id: slot.weight for slot in plan.members}  # bounded claims, as the MEC planned
             cluster = aggregate_cluster(self.algorithm, [reweighted(update, plan.weight)]
                                         + [reweighted(accepted[m], weight[m]) for m in members])
-            left_out = [members[i - 1] for i in cluster.rejected]
-            kept = [m for m in members if m not in left_out]
+            kept, left_out = cluster.split(members)
             # the header states the claims (the MEC checks them); the aggregate weighs the bounded ones
             header.num_samples = update.num_samples + sum(accepted[m].num_samples for m in kept)
             update = cluster.update
