@@ -111,14 +111,17 @@ def launch(
     force: opt.Force = False,
     insecure: bool = typer.Option(False, "--insecure", help="Plaintext gRPC (default: mutual TLS with a PKI made "
                                                              "for the run in OUT/tls)."),
+    per_process: str = typer.Option(
+        "auto", help="Vehicles per cvfl-vehicle process (--vehicle-ids): a number, or 'auto' = vehicles / CPU cores."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Run the same process as `cvfl simulate` as real processes: one cvfl-server and N cvfl-vehicle on loopback."""
     cfg = opt.resolve(config, set_, data_dir, scenario=scenario, dataset=dataset, model=model, algorithm=algorithm,
                       shift=shift, rounds=rounds, vehicles=vehicles, seed=seed, time_scale=time_scale)
     from cvfl.common.datasets import locate_dataset
-    from cvfl.launch import launch as run_launch
+    from cvfl.launch import launch as run_launch, per_process_count
 
+    group = per_process_count(per_process, cfg.run.vehicles)
     if not cfg.run.task:
         locate_dataset(cfg.run.dataset, cfg.run.data_dir or None)
     label = f"launch · {cfg.run.vehicles} vehicles · {cfg.run.algorithm} · {cfg.run.scenario}"
@@ -139,7 +142,8 @@ def launch(
                 progress.update(bar, advance=1, acc=f"{m['test_accuracy']:.3f}", heads=m["n_cluster_heads"],
                                 part=m["n_participants"])
 
-        summary = run_launch(cfg, out, on_event, mode=opt.output_mode(resume, force), tls=not insecure)
+        summary = run_launch(cfg, out, on_event, mode=opt.output_mode(resume, force), tls=not insecure,
+                             per_process=group)
     print_summary(summary, out, "cvfl launch")
 
 
@@ -338,13 +342,17 @@ def bench_launch(
     vehicles: int = typer.Option(30, help="Vehicle processes."),
     rounds: int = typer.Option(6, help="Rounds of each run."),
     seed: int = typer.Option(0),
+    per_process: str = typer.Option("auto", help="Vehicles per cvfl-vehicle process, as `cvfl launch --per-process`."),
+    baseline_per_process: Optional[int] = typer.Option(
+        None, help="Also launch with this many vehicles per process (1: a process per vehicle) and compare start-up."),
     set_: opt.Set = None,
 ) -> None:
-    """Compare networked rounds (cvfl launch) with in-process rounds (cvfl simulate); peak memory per process."""
+    """Compare networked rounds (cvfl launch) with in-process rounds (cvfl simulate); start-up; memory per process."""
     from cvfl.bench.networked import run_networked_bench
+    from cvfl.launch import per_process_count
 
     cfg = load_config(None, set_ or [], vehicles=vehicles, rounds=rounds, seed=seed)
-    result = run_networked_bench(cfg)
+    result = run_networked_bench(cfg, per_process_count(per_process, vehicles), baseline_per_process)
     print_key_values(f"networked vs in-process: {vehicles} vehicles, {rounds} rounds", result)
 
 

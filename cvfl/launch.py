@@ -42,11 +42,15 @@ def launch(
     extra_vehicle_args: list[str] | None = None,
     mode: str = "new",
     tls: bool = True,
+    per_process: int = 1,
 ) -> dict:
     """Run ``config`` as real processes on loopback; return the summary the server wrote.
 
-    ``mode`` is the server's for ``out_dir``: ``"new"``, ``"resume"`` or ``"force"``.
+    ``mode`` is the server's for ``out_dir``: ``"new"``, ``"resume"`` or ``"force"``. ``per_process`` vehicles
+    share one ``cvfl-vehicle`` process (``--vehicle-ids``); its log is ``vehicles-FIRST-LAST.log``.
     """
+    if per_process < 1:
+        raise CvflError(f"per_process must be ≥ 1, got {per_process}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     tls_dir = run_pki(out / "tls", config.run.vehicles, reuse=mode == "resume") if tls else None
@@ -84,12 +88,14 @@ def launch(
                 handles[0].flush()
                 reason = (logs / "server.log").read_text().strip().splitlines()[-1:] or ["no output"]
                 raise CvflError(f"cvfl-server exited before listening ({reason[0]}); see {logs / 'server.log'}")
-            for k in range(config.run.vehicles):
+            for first, last in vehicle_groups(config.run.vehicles, per_process):
+                ids, log_name = ((["--vehicle-id", str(first)], f"vehicle-{first}.log") if per_process == 1 else
+                                 (["--vehicle-ids", f"{first}-{last}"], f"vehicles-{first}-{last}.log"))
                 children.append(subprocess.Popen(
-                    [*program_command("cvfl.vehicle.cli"), "--server", address, "--vehicle-id", str(k),
+                    [*program_command("cvfl.vehicle.cli"), "--server", address, *ids,
                      "--v2v-listen", "127.0.0.1:0", "--log-level", "INFO", *server_tls, *allowed,
                      *(extra_vehicle_args or [])],
-                    stdout=subprocess.DEVNULL, stderr=log_file(f"vehicle-{k}.log"),
+                    stdout=subprocess.DEVNULL, stderr=log_file(log_name),
                 ))
             summary = None
             for line in server.stdout:
@@ -107,6 +113,20 @@ def launch(
             stop_all(children)
             for handle in handles:
                 handle.close()
+
+
+def per_process_count(text: str, vehicles: int) -> int:
+    """Return the vehicles per process of ``--per-process``: a positive number, or ``auto`` (spread over the cores)."""
+    if text == "auto":
+        return max(1, -(-vehicles // (os.cpu_count() or 1)))
+    if not text.isdigit() or int(text) < 1:
+        raise CvflError(f"--per-process takes a number ≥ 1 or 'auto', got {text!r}")
+    return int(text)
+
+
+def vehicle_groups(vehicles: int, per_process: int) -> list[tuple[int, int]]:
+    """Return the (first, last) ids of each vehicle process: ``per_process`` consecutive ids each, the last one fewer."""
+    return [(first, min(first + per_process, vehicles) - 1) for first in range(0, vehicles, per_process)]
 
 
 def run_pki(directory: Path, vehicles: int, reuse: bool, server_names: tuple[str, ...] = ()) -> Path:

@@ -269,21 +269,24 @@ class CvflServer:
         raise AssertionError(f"the server ended before a {kind!r} event; see {self.log}")
 
     def start_vehicle(self, *options: str, vehicle_id: int | str = "auto", log_name: str | None = None,
-                      popen: Callable[..., subprocess.Popen] | None = None) -> subprocess.Popen:
+                      popen: Callable[..., subprocess.Popen] | None = None,
+                      vehicle_ids: str | None = None) -> subprocess.Popen:
         """Return a started ``cvfl-vehicle`` of this server (``--vehicle-id``, then ``options``), logging to a file.
 
         With TLS, vehicle ``k`` gets ``--tls-dir`` (its ``vehicle-k.*``); an 'auto' one gets the
-        next certificate's three files and finds its id in the certificate.
+        next certificate's three files and finds its id in the certificate. ``vehicle_ids``
+        (e.g. ``"0-2"``) starts one process hosting those vehicles instead (``--vehicle-ids``).
         """
         name = log_name or f"vehicle-{vehicle_id}-{time.monotonic_ns()}.log"  # a restarted vehicle: a new log
         self._logs.append(open(self.directory / name, "w"))
         tls = self._tls
-        if self.tls_dir is not None and vehicle_id == "auto":
+        identity = ["--vehicle-ids", vehicle_ids] if vehicle_ids is not None else ["--vehicle-id", str(vehicle_id)]
+        if self.tls_dir is not None and vehicle_id == "auto" and vehicle_ids is None:
             files = vehicle_files(self.tls_dir, self._next_auto)
             self._next_auto += 1
             tls = ["--tls-ca", str(files.ca), "--tls-cert", str(files.cert), "--tls-key", str(files.key)]
         vehicle = (popen or subprocess.Popen)(
-            [*program_command("cvfl.vehicle.cli"), "--server", self.address, "--vehicle-id", str(vehicle_id),
+            [*program_command("cvfl.vehicle.cli"), "--server", self.address, *identity,
              "--log-level", "INFO", *tls, *self._allowed, *options], stdout=subprocess.DEVNULL, stderr=self._logs[-1])
         self.vehicles.append(vehicle)
         return vehicle

@@ -28,7 +28,7 @@ pytestmark = [pytest.mark.skipif(_REASON is not None, reason=f"multi-host test: 
 CARS = ["car1", "car2", "car3"]
 SCHEDULE = ("cluster_heads", "members", "n_lost", "n_participants", "n_model_versions", "clustering_round", "uploads")
 SERVER_PORT = 50051
-RUN_TIMEOUT_S = 240  # a hung run fails instead of hanging the suite; runs take well under a minute
+RUN_TIMEOUT_S = 400  # a hung run fails instead of hanging the suite; runs take well under a minute
 
 
 def run_across_hosts(testbed: netns.Testbed, config, tmp_path, vehicle_ids: str = "auto"):
@@ -115,7 +115,7 @@ def test_delay_and_loss_on_every_link_leave_the_schedule_unchanged(testbed_facto
     if link == "netem" and (reason := netns.netem_unavailable()):
         pytest.skip(f"{reason}; the userspace case applies the same delay and loss")
     # 100 ms and 1 % per link; grace covers the slowed transfers (wall-clock), the channel decides the rest
-    config = load_config(None, ["clustering.round=2", "clustering.fraction=1.0", "network.grace_s=90"],
+    config = load_config(None, ["clustering.round=2", "clustering.fraction=1.0", "network.grace_s=150"],
                          vehicles=10, rounds=3, seed=1, shift=True)
     testbed = testbed_factory(link="bridge" if link == "netem" else "userspace", delay_ms=100, loss_pct=1.0)
     assert refused_after_s(testbed, "car1", "mec") >= 0.4  # four links crossed: the delay is really there

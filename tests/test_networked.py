@@ -141,7 +141,8 @@ def _descendants(pid):
 def test_ctrl_c_on_launch_leaves_no_process_behind(tmp_path, whole_group):
     launcher = subprocess.Popen(
         # rounds enough that the run cannot end before the signal, however slowly this test is scheduled
-        [sys.executable, "-m", "cvfl.cli", "launch", "--vehicles", "10", "--rounds", "2000", "--out", str(tmp_path), "-q"],
+        [sys.executable, "-m", "cvfl.cli", "launch", "--vehicles", "10", "--rounds", "2000", "--out", str(tmp_path), "-q",
+         "--per-process", "2"],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True,
         # as from a terminal: a suite started in the background (`cmd &`) inherits SIGINT ignored, and Python keeps it so
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
@@ -150,7 +151,7 @@ def test_ctrl_c_on_launch_leaves_no_process_behind(tmp_path, whole_group):
         assert time.monotonic() < deadline and launcher.poll() is None, "the run never started a round"
         time.sleep(0.2)
     children = _descendants(launcher.pid)
-    assert len(children) >= 11  # the server and ten vehicles
+    assert len(children) >= 6  # the server and five processes of two vehicles each
     if whole_group:  # a terminal's Ctrl-C reaches every process of the foreground group
         os.killpg(launcher.pid, signal.SIGINT)
     else:  # only the launcher is interrupted: it must stop its children itself

@@ -26,11 +26,15 @@ app = typer.Typer(add_completion=False, pretty_exceptions_enable=False,
 @app.command()
 def run(
     server: str = typer.Option(..., help="HOST:PORT of the cvfl-server."),
-    vehicle_id: str = typer.Option(..., help="This vehicle's id, 0 … K−1, or 'auto': with TLS the id in its certificate "
-                                                "(among several in --tls-dir, the lowest free one); with --insecure, the "
-                                                "lowest free id the server has."),
+    vehicle_id: Optional[str] = typer.Option(
+        None, help="This vehicle's id, 0 … K−1, or 'auto': with TLS the id in its certificate (among several in "
+                   "--tls-dir, the lowest free one); with --insecure, the lowest free id the server has."),
+    vehicle_ids: Optional[str] = typer.Option(
+        None, help="Run many vehicles in this process, e.g. 0-99 or 0,3,5-7: each with its own certificate (from "
+                   "--tls-dir), MEC session and V2V port; they share the torch import and the data set."),
     v2v_listen: str = typer.Option("127.0.0.1:0", help="HOST:PORT for this vehicle's V2V service (port 0: any)."),
-    v2v_advertise: Optional[str] = typer.Option(None, help="HOST:PORT other vehicles use to reach it (default: --v2v-listen's host)."),
+    v2v_advertise: Optional[str] = typer.Option(
+        None, help="HOST:PORT other vehicles use to reach it (default: --v2v-listen's host); port 0: the bound one."),
     data_dir: opt.DataDir = None,
     tls_dir: opt.TlsDir = None,
     tls_ca: opt.TlsCa = None,
@@ -54,37 +58,78 @@ def run(
     among several, the lowest that no running vehicle holds (compose replicas).
     """
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(name)s %(message)s", stream=sys.stderr)
-    from cvfl.vehicle.client import VehicleProcess
-
     host, _, port = server.rpartition(":")
     if not host or not port.isdigit():
         raise CvflError(f"--server needs HOST:PORT, got {server!r}")
+    if attack is not None and attack not in ATTACKS:
+        raise CvflError(f"--attack {attack!r} is not one of: {', '.join(ATTACKS)}")
+    if attack_scale is not None and (attack is None or attack_scale < 0):
+        raise CvflError("--attack-scale needs --attack and a value ≥ 0")
+    if (vehicle_id is None) == (vehicle_ids is None):
+        raise CvflError("give --vehicle-id ID (one vehicle) or --vehicle-ids 0-99 (many in this process), not both")
+    tls_options = (tls_dir, tls_ca, tls_cert, tls_key, tls_crl, insecure)
+    common = dict(server=server, v2v_listen=v2v_listen, v2v_advertise=v2v_advertise,
+                  data_dir=str(data_dir) if data_dir else None, allow_tasks=allow_task or (),
+                  allow_algorithms=allow_algorithm or (), attack=(attack, attack_scale))
+    if vehicle_ids is not None:
+        _run_host(vehicle_ids, tls_options, common)
+    else:
+        _run_one(vehicle_id, tls_options, common)
+
+
+def _run_one(vehicle_id: str, tls_options: tuple, common: dict) -> None:
+    from cvfl.vehicle.client import VehicleProcess
+
     if vehicle_id != "auto" and not vehicle_id.isdigit():
         raise CvflError(f"--vehicle-id must be a non-negative integer or 'auto', got {vehicle_id!r}")
     number = -1 if vehicle_id == "auto" else int(vehicle_id)
+    tls_dir = tls_options[0]
     if number == -1 and tls_dir is not None and len(list(tls_dir.glob("vehicle-*.crt"))) > 1:
         from cvfl.vehicle.claim import claim_vehicle_id
 
         number, _claim = claim_vehicle_id(tls_dir)  # replicas sharing one PKI: a certificate each, while we run
-    tls = opt.tls_material(tls_dir, tls_ca, tls_cert, tls_key, tls_crl, insecure, None if number == -1 else number)
+    tls = opt.tls_material(*tls_options, None if number == -1 else number)
     if tls is not None:
         if tls.vehicle_id is None:
             raise CvflError("the TLS certificate names no vehicle (cvfl:vehicle:<id>): give a vehicle's certificate")
         if number not in (-1, tls.vehicle_id):
             raise CvflError(f"--vehicle-id {number} but the certificate is vehicle {tls.vehicle_id}'s")
         number = tls.vehicle_id
-    if attack is not None and attack not in ATTACKS:
-        raise CvflError(f"--attack {attack!r} is not one of: {', '.join(ATTACKS)}")
-    if attack_scale is not None and (attack is None or attack_scale < 0):
-        raise CvflError("--attack-scale needs --attack and a value ≥ 0")
-    process = VehicleProcess(server, number, v2v_listen, v2v_advertise, str(data_dir) if data_dir else None, tls=tls,
-                             allow_tasks=allow_task or (), allow_algorithms=allow_algorithm or (),
-                             attack=(attack, attack_scale))
+    process = VehicleProcess(vehicle_id=number, tls=tls, **common)
     signal.signal(signal.SIGHUP, lambda *_: process.reload_revocations())
     try:
         process.run()
     except grpc.RpcError as exc:
-        raise CvflError(f"server {server}: {exc.code().name} {exc.details()}") from None
+        raise CvflError(f"server {common['server']}: {exc.code().name} {exc.details()}") from None
+
+
+def _run_host(vehicle_ids: str, tls_options: tuple, common: dict) -> None:
+    from cvfl.common.memory import memory_line
+    from cvfl.vehicle.client import VehicleProcess
+    from cvfl.vehicle.host import SharedData, parse_vehicle_ids, run_all
+
+    ids = parse_vehicle_ids(vehicle_ids)
+    if not common["v2v_listen"].endswith(":0"):
+        raise CvflError(f"--vehicle-ids needs --v2v-listen HOST:0 (each vehicle binds its own port), "
+                        f"got {common['v2v_listen']!r}")
+    if common["v2v_advertise"] is not None and not common["v2v_advertise"].endswith(":0"):
+        raise CvflError("--vehicle-ids needs --v2v-advertise HOST:0: each vehicle advertises its own bound port")
+    tls_dir, _ca, cert, *_ = tls_options
+    if cert is not None:
+        raise CvflError("--vehicle-ids needs --tls-dir (a certificate per vehicle), not --tls-cert")
+    tls = {k: opt.tls_material(*tls_options, k) for k in ids}  # every certificate checked before any vehicle joins
+    shared = SharedData(expected=len(ids))
+    processes = {k: VehicleProcess(vehicle_id=k, tls=tls[k], shared=shared, report_memory=False, **common) for k in ids}
+    signal.signal(signal.SIGHUP, lambda *_: [p.reload_revocations() for p in processes.values()])
+    failures = run_all(ids, lambda k: processes[k].run())
+    logging.getLogger("cvfl.vehicle").info(memory_line(f"vehicles {vehicle_ids}"))
+    details = {k: f"{e.code().name} {e.details()}" if isinstance(e, grpc.RpcError) else str(e) for k, e in failures.items()}
+    for k in sorted(details):
+        logging.getLogger("cvfl.vehicle").error("vehicle %d failed: %s", k, details[k])
+    if failures:
+        first = min(failures)
+        raise CvflError(f"{len(failures)} of {len(ids)} vehicles failed (vehicle {first}: {details[first]}); "
+                        f"the others ran to the end")
 
 
 def main() -> None:

@@ -22,8 +22,6 @@ from cvfl.common.attacks import attack_of
 from cvfl.common.config import Config, loads_config
 from cvfl.common.errors import CvflError
 from cvfl.common.memory import memory_line
-from cvfl.common.population import make_population
-from cvfl.common.task import load_task
 from cvfl.common.guard import Gate
 from cvfl.common.pki import vehicle_host_name
 from cvfl.common.tls import Tls, bind, open_channel
@@ -33,9 +31,12 @@ from cvfl.v1 import cvfl_pb2 as pb
 from cvfl.v1 import cvfl_pb2_grpc as rpc
 from cvfl.vehicle.agent import VehicleAgent
 from cvfl.vehicle.allowed import check_code
+from cvfl.vehicle.host import SharedData
 from cvfl.vehicle.v2v import HeadService
 
 log = logging.getLogger("cvfl.vehicle")
+# refusals that say "not now" rather than "no": the call is repeated within its budget
+_BUSY_OR_AWAY = frozenset({grpc.StatusCode.RESOURCE_EXHAUSTED, grpc.StatusCode.UNAVAILABLE})
 
 
 TRANSIENT = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED, grpc.StatusCode.RESOURCE_EXHAUSTED,
@@ -59,7 +60,8 @@ class VehicleProcess:
     def __init__(self, server: str, vehicle_id: int, v2v_listen: str, v2v_advertise: str | None = None,
                  data_dir: str | None = None, join_timeout_s: float = 300.0, tls: Tls | None = None,
                  allow_tasks: Sequence[str] = (), allow_algorithms: Sequence[str] = (),
-                 attack: tuple[str | None, float | None] = (None, None)) -> None:
+                 attack: tuple[str | None, float | None] = (None, None), shared: SharedData | None = None,
+                 report_memory: bool = True) -> None:
         self.server_address = server
         self.vehicle_id = vehicle_id
         self.v2v_listen = v2v_listen
@@ -69,6 +71,8 @@ class VehicleProcess:
         self.tls = tls
         self.allowed = (tuple(allow_tasks), tuple(allow_algorithms))
         self.attack = attack  # (kind, scale) of --attack: malicious whatever the config says
+        self.shared = shared  # the data set, with the other vehicles of this process (cvfl.vehicle.host)
+        self.report_memory = report_memory  # a host reports its memory once, not per vehicle
         self.head_gate: Gate | None = None
         self._session: VehicleSession | None = None
 
@@ -82,7 +86,9 @@ class VehicleProcess:
         try:
             port = bind(v2v, self.v2v_listen, self.tls)
             host = self.v2v_listen.rsplit(":", 1)[0]
-            address = self.v2v_advertise or f"{host}:{port}"
+            address = self.v2v_advertise or f"{host}:0"
+            if address.endswith(":0"):  # the port this vehicle bound (many vehicles of one host share its address)
+                address = f"{address[:-2]}:{port}"
             try:
                 grpc.channel_ready_future(channel).result(timeout=2.0)
             except grpc.FutureTimeoutError:
@@ -100,7 +106,8 @@ class VehicleProcess:
                                gate=self.head_gate)
             v2v.add_generic_rpc_handlers(head.handlers())
             v2v.start()
-            session = VehicleSession(vehicle_id, config, mec, head, num_parameters, self.tls, self.attack)
+            session = VehicleSession(vehicle_id, config, mec, head, num_parameters, self.tls, self.attack,
+                                     self.shared, reply.config_toml)
             log.info("vehicle %d joined, V2V at %s, %d samples", vehicle_id, address, session.agent.num_samples)
             self._session = session
             while not session.follow():
@@ -117,7 +124,8 @@ class VehicleProcess:
                 self._session.close()
             v2v.stop(grace=1.0)
             channel.close()
-            log.info(memory_line(f"vehicle {self.vehicle_id}"))
+            if self.report_memory:
+                log.info(memory_line(f"vehicle {self.vehicle_id}"))
 
     def reload_revocations(self) -> None:
         """Refuse, as cluster-head, the certificates the CA's revocation list names now (SIGHUP)."""
@@ -152,7 +160,8 @@ class VehicleSession:
     """A joined vehicle: its agent, its head service and the instructions it follows."""
 
     def __init__(self, vehicle_id: int, config: Config, mec: rpc.MecStub, head: HeadService,
-                 num_parameters: int, tls: Tls | None = None, attack: tuple[str | None, float | None] = (None, None)) -> None:
+                 num_parameters: int, tls: Tls | None = None, attack: tuple[str | None, float | None] = (None, None),
+                 shared: SharedData | None = None, config_key: str = "") -> None:
         self.vehicle_id = vehicle_id
         self.tls = tls
         self._models: dict[tuple[int, int], np.ndarray] = {}  # (round, version) → parameters fetched
@@ -164,12 +173,10 @@ class VehicleSession:
         self.time_scale = config.network.time_scale
         torch.set_num_threads(config.training.threads)
         self.algorithm = load_algorithm(config)  # its head tier is what this vehicle runs as cluster-head
-        task = load_task(config)
-        data = make_population(config, task).vehicles[vehicle_id]
-        self.agent = VehicleAgent(data, task, config.training, config.run.seed,
-                                  attack_of(config, vehicle_id, *attack))
-        if hasattr(task, "release"):
-            task.release()  # the agent holds its own samples; the whole data set need not stay in memory
+        task, self.agent = (shared or SharedData()).take(
+            config, config_key, vehicle_id,
+            lambda task, data: VehicleAgent(data, task, config.training, config.run.seed,
+                                            attack_of(config, vehicle_id, *attack)))
         self.model = task.build_model()
         # torch loads its compiler stack when the first optimizer is built (~1 s): do it now, not in round 1
         torch.optim.SGD(self.model.parameters(), lr=0.1)
@@ -246,7 +253,7 @@ class VehicleSession:
         if plan.role == "member":
             self._wait_emulated(start, plan.arrival_s)
             self._call(self._head_stub(plan.head_address, plan.head_id).Submit,
-                       lambda: update_chunks(header, update.delta))
+                       lambda: update_chunks(header, update.delta), budget_s=plan.member_wait_s)
             return
         if plan.role == "head":
             collect_wait_s = max(0.0, start + self.time_scale * plan.collect_deadline_s - time.monotonic())
@@ -286,19 +293,24 @@ class VehicleSession:
             channel.close()
         self._heads.clear()
 
-    def _call(self, method, make_request: Callable) -> None:
+    def _call(self, method, make_request: Callable, budget_s: float | None = None) -> None:
         """Send ``make_request()``, and log (not raise) a refusal: a late update is the channel's verdict, not a crash.
 
-        A receiver too busy to take the call (RESOURCE_EXHAUSTED) is asked again within the grace.
+        A receiver too busy to take the call (RESOURCE_EXHAUSTED) or out of reach for a moment (UNAVAILABLE: a
+        connection that is still being made or that broke mid-stream) is asked again, with a fresh request, until
+        ``budget_s`` (default: the round's grace) has passed. A receiver that already holds the update answers the
+        repeat ALREADY_EXISTS, so a retry never counts twice.
         """
-        deadline = time.monotonic() + self.grace_s
+        deadline = time.monotonic() + (self.grace_s if budget_s is None else budget_s)
+        pause_s = 0.2
         while True:
             try:
-                reply = method(make_request(), timeout=max(deadline - time.monotonic(), 0.1))
+                reply = method(make_request(), timeout=max(deadline - time.monotonic(), 0.1), wait_for_ready=True)
                 break
             except grpc.RpcError as exc:
-                if exc.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and time.monotonic() + 0.2 < deadline:
-                    time.sleep(0.2)
+                if exc.code() in _BUSY_OR_AWAY and time.monotonic() + pause_s < deadline:
+                    time.sleep(pause_s)
+                    pause_s = min(2 * pause_s, 2.0)
                     continue
                 log.warning("vehicle %d: %s refused: %s %s", self.vehicle_id, getattr(method, "_method", "call"),
                             exc.code().name, exc.details())

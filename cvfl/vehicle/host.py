@@ -1,0 +1,89 @@
+"""Many vehicles in one process (``cvfl-vehicle --vehicle-ids 0-99``).
+
+Each vehicle keeps everything that makes it a vehicle on the wire: its own id (and
+certificate), its own MEC session and its own V2V endpoint. What the process
+shares is what costs memory and start-up time but says nothing about identity:
+the torch import, the data set and the partition every vehicle derives from the
+run's seed (:class:`SharedData`). The server cannot tell a hosted vehicle from a
+vehicle process.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable, Sequence
+
+from cvfl.common.config import Config
+from cvfl.common.errors import CvflError
+from cvfl.common.population import VehicleData, make_population
+from cvfl.common.task import load_task
+
+log = logging.getLogger("cvfl.vehicle")
+
+
+def parse_vehicle_ids(text: str) -> tuple[int, ...]:
+    """Return the ids of ``text``: comma-separated ids and inclusive ranges, e.g. ``"0-99"`` or ``"0,3,5-7"``."""
+    ids: list[int] = []
+    for part in (p.strip() for p in text.split(",")):
+        low, dash, high = part.partition("-")
+        if not low.isdigit() or (dash and not high.isdigit()):
+            raise CvflError(f"--vehicle-ids takes ids and ranges like 0-99 or 0,3,5-7; {part!r} is neither")
+        first, last = int(low), int(high) if dash else int(low)
+        if last < first:
+            raise CvflError(f"--vehicle-ids range {part!r} runs backwards")
+        ids.extend(range(first, last + 1))
+    if len(set(ids)) != len(ids):
+        raise CvflError(f"--vehicle-ids {text!r} names a vehicle twice")
+    return tuple(ids)
+
+
+class SharedData:
+    """The task and the partition, loaded once for the ``expected`` vehicles of this process.
+
+    Every vehicle takes its own samples; once all have, the data set itself is
+    dropped (a task with ``release``), as a single vehicle process does.
+    """
+
+    def __init__(self, expected: int = 1) -> None:
+        self.expected = expected
+        self._lock = threading.Lock()
+        self._key: str | None = None
+        self._task = None
+        self._vehicles: tuple[VehicleData, ...] = ()
+        self._taken: set[int] = set()
+
+    def take(self, config: Config, key: str, vehicle_id: int, make: Callable):
+        """Return (task, ``make(task, data)``) for vehicle ``vehicle_id`` of the run whose resolved configuration
+        is ``key``; ``make`` copies the vehicle's samples out of the data set (it runs before the set is dropped)."""
+        with self._lock:
+            if key != self._key:  # the first vehicle (or another run): load what the config names
+                self._task = load_task(config)
+                self._vehicles = make_population(config, self._task).vehicles
+                self._key, self._taken = key, set()
+            made = make(self._task, self._vehicles[vehicle_id])
+            self._taken.add(vehicle_id)
+            if len(self._taken) >= self.expected and hasattr(self._task, "release"):
+                self._task.release()  # the agents hold their own samples; the whole data set need not stay in memory
+            return self._task, made
+
+
+def run_all(vehicles: Sequence[int], run_one: Callable[[int], None]) -> dict[int, BaseException]:
+    """Run ``run_one(id)`` for every id in a thread of its own; return the failures by vehicle id.
+
+    One vehicle failing (its server refused it, its certificate was revoked) stops only that vehicle.
+    """
+    failures: dict[int, BaseException] = {}
+
+    def target(vehicle_id: int) -> None:
+        try:
+            run_one(vehicle_id)
+        except BaseException as exc:  # noqa: BLE001 — reported per vehicle below, never lost in a thread
+            failures[vehicle_id] = exc
+
+    threads = [threading.Thread(target=target, args=(k,), name=f"vehicle-{k}", daemon=True) for k in vehicles]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    return failures

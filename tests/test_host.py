@@ -1,0 +1,102 @@
+"""Many vehicles in one ``cvfl-vehicle`` process: the same run, each vehicle still its own identity on the wire."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+
+import pytest
+
+from cvfl.common import pki
+from cvfl.common.errors import CvflError
+from cvfl.launch import launch, per_process_count, vehicle_groups
+from cvfl.simulation import run_simulation
+from cvfl.vehicle.host import parse_vehicle_ids
+from tests.conftest import CvflServer, assert_same_metrics, blobs_config, one_line_error, run_cli
+
+
+@pytest.mark.parametrize("text, ids", [("0-3,7", (0, 1, 2, 3, 7)), ("5", (5,)), ("2-2, 9-10", (2, 9, 10))])
+def test_vehicle_ids_are_ids_and_inclusive_ranges(text, ids):
+    assert parse_vehicle_ids(text) == ids
+
+
+@pytest.mark.parametrize("text, says", [("3-1", "backwards"), ("a", "neither"), ("1,0-2", "twice"), ("", "neither"),
+                                        ("-4", "neither"), ("1-", "neither")])
+def test_bad_vehicle_ids_are_refused_naming_the_fault(text, says):
+    with pytest.raises(CvflError, match=says):
+        parse_vehicle_ids(text)
+
+
+def test_vehicles_are_grouped_consecutively_and_auto_spreads_them_over_the_cores():
+    assert vehicle_groups(10, 4) == [(0, 3), (4, 7), (8, 9)]
+    assert vehicle_groups(3, 1) == [(0, 0), (1, 1), (2, 2)]
+    assert vehicle_groups(3, 10) == [(0, 2)]
+    cores = os.cpu_count() or 1
+    assert len(vehicle_groups(30, per_process_count("auto", 30))) == min(cores, 30)
+    assert per_process_count("7", 30) == 7
+    for bad in ("0", "-1", "x"):
+        with pytest.raises(CvflError, match="--per-process"):
+            per_process_count(bad, 30)
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--vehicle-id", "0", "--vehicle-ids", "0-1"], "not both"),
+    ([], "not both"),
+    (["--vehicle-ids", "0-1", "--v2v-listen", "127.0.0.1:7000"], "HOST:0"),
+    (["--vehicle-ids", "0-1", "--v2v-advertise", "10.0.0.1:7000"], "HOST:0"),
+    (["--vehicle-ids", "1-0"], "backwards"),
+])
+def test_a_host_refuses_options_it_cannot_honour_in_one_line(args, says):
+    result = run_cli("--server", "127.0.0.1:1", "--insecure", *args, module="cvfl.vehicle.cli")
+    assert result.returncode == 2
+    assert says in one_line_error(result)
+
+
+@pytest.mark.slow
+def test_vehicles_hosted_four_to_a_process_run_the_simulated_rounds(tmp_path):
+    # members miss their heads' deadlines: the losses, too, must be the in-process run's
+    config = blobs_config("training.time_jitter=3.0", "training.batch_seconds=0.1", vehicles=10, rounds=3, seed=3)
+    simulated, _ = run_simulation(config)
+    launch(config, tmp_path, per_process=4)
+    networked = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert sum(m["n_lost"] for m in simulated) > 0
+    assert_same_metrics(networked, simulated)
+    logs = sorted(p.name for p in (tmp_path / "logs").glob("vehicle*.log"))
+    assert logs == ["vehicles-0-3.log", "vehicles-4-7.log", "vehicles-8-9.log"]
+    server_log = (tmp_path / "logs" / "server.log").read_text()
+    # ten ordinary vehicles to the server, each with a V2V port of its own
+    ports = {int(k): port for k, port in re.findall(r"vehicle (\d+) joined \(V2V at [\d.]+:(\d+)\)", server_log)}
+    assert sorted(ports) == list(range(10)) and len(set(ports.values())) == 10
+
+
+@pytest.mark.slow
+def test_a_revoked_vehicle_of_a_host_is_cut_off_and_its_neighbours_run_on(tmp_path):
+    config = blobs_config("network.grace_s=5", "network.reconnect_s=5", vehicles=3, rounds=6, seed=4)
+    with CvflServer(config, tmp_path) as server:
+        host = server.start_vehicle(vehicle_ids="0-2", log_name="host.log")
+        while server.next("round")["metrics"]["round"] < 2:
+            pass
+        pki.revoke(server.tls_dir, 1)
+        server.process.send_signal(signal.SIGHUP)
+        summary = server.next("done")["summary"]
+        assert server.process.wait(timeout=60) == 0
+        assert host.wait(timeout=60) == 2
+    log = (tmp_path / "host.log").read_text()
+    assert "1 of 3 vehicles failed (vehicle 1:" in log.strip().splitlines()[-1]
+    assert "vehicle 0: shutdown" in log and "vehicle 2: shutdown" in log  # the others saw the run to its end
+    later = [m for m in server.metrics() if m["round"] >= 4]
+    assert later and all(1 not in {v for v, _ in m["members"]} | set(m["cluster_heads"]) for m in later)
+    assert summary["vehicles_lost"] == 1
+
+
+@pytest.mark.slow
+def test_a_host_missing_one_certificate_starts_none_of_its_vehicles(tmp_path):
+    config = blobs_config(vehicles=3, rounds=1)
+    with CvflServer(config, tmp_path) as server:
+        (server.tls_dir / "vehicle-2.key").unlink()
+        host = server.start_vehicle(vehicle_ids="0-2", log_name="host.log")
+        assert host.wait(timeout=60) == 2
+        assert "vehicle-2" in (tmp_path / "host.log").read_text().strip().splitlines()[-1]
+        assert "joined" not in server.log.read_text()  # no vehicle of the host joined: it failed before any did
