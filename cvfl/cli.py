@@ -337,6 +337,29 @@ def bench_mobility(
                      result)
 
 
+@bench_app.command("aggregation")
+def bench_aggregation(
+    experiment: str = typer.Option("robustness", help="The experiment whose defences (its honest runs) are timed."),
+    vehicles: int = typer.Option(30, help="Vehicles of each run."),
+    rounds: int = typer.Option(10, help="Rounds of each run."),
+    seed: int = typer.Option(0),
+) -> None:
+    """Time both aggregation tiers of each defence in a cvfl simulate run: their share of the round's wall time."""
+    from cvfl.bench.aggregation import run_aggregation_bench
+    from cvfl.experiments.schema import resolve_experiments
+
+    rows = run_aggregation_bench(resolve_experiments([experiment])[0], vehicles, rounds, seed)
+    table = Table(title=f"aggregation time: {vehicles} vehicles, {rounds} rounds, no attacker")
+    for column in ("defence", "MEC rule", "head rule", "head ms/round", "MEC ms/round", "round s", "share"):
+        table.add_column(column, justify="left" if column in ("defence", "MEC rule", "head rule") else "right")
+    for r in rows:
+        table.add_row(r["defence"], r["mec"], r["head"], f"{r['head_ms_per_round']:.1f}", f"{r['mec_ms_per_round']:.1f}",
+                      f"{r['round_s']:.2f}", f"{100 * r['share']:.2f} %")
+    out_console.print(table)
+    print_key_values("largest share", {"defence": max(rows, key=lambda r: r["share"])["defence"],
+                                       "share": max(r["share"] for r in rows)})
+
+
 @bench_app.command("launch")
 def bench_launch(
     vehicles: int = typer.Option(30, help="Vehicle processes."),

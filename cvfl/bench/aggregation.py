@@ -1,0 +1,81 @@
+"""``cvfl bench aggregation``: the share of a round's wall time the configured aggregation rules take.
+
+Each defence of an experiment (by default ``robustness``: its honest runs, one per
+defence label) is run with ``cvfl simulate`` while both tiers are timed: every
+cluster-head's aggregate (:func:`~cvfl.server.algorithms.tiers.head_aggregate`) and
+the MEC's (:func:`~cvfl.server.algorithms.tiers.mec_apply`), wherever the built-in
+algorithms call them. The share is their total time over the run's total round wall
+time. Plain FedAvg, measured in the same process, is the baseline.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+from cvfl.common.config import load_config
+from cvfl.experiments.schema import Experiment, run_overrides
+from cvfl.server.algorithms import cvfl as cvfl_algorithm
+from cvfl.server.algorithms import tiers
+from cvfl.server.algorithms import vanilla
+from cvfl.simulation import run_simulation
+
+_CALLERS = (cvfl_algorithm, vanilla)  # the modules that call the two tiers by name
+
+
+@contextmanager
+def timed_tiers() -> Iterator[dict[str, float]]:
+    """Time every call of the two tiers' aggregation while the block runs; yield the seconds by tier."""
+    seconds = {"head": 0.0, "mec": 0.0}
+
+    def timed(function, tier: str):
+        def call(*args, **kwargs):
+            start = time.perf_counter()
+            try:
+                return function(*args, **kwargs)
+            finally:
+                seconds[tier] += time.perf_counter() - start
+        return call
+
+    originals = [(module, name, getattr(module, name)) for module in _CALLERS for name in ("head_aggregate", "mec_apply")]
+    for module, name, function in originals:
+        if function is not getattr(tiers, name):
+            raise RuntimeError(f"{module.__name__}.{name} is not {tiers.__name__}.{name}: the bench would miss it")
+        setattr(module, name, timed(function, "head" if name == "head_aggregate" else "mec"))
+    try:
+        yield seconds
+    finally:
+        for module, name, function in originals:
+            setattr(module, name, function)
+
+
+def defences(experiment: Experiment) -> list[tuple[str, list[str]]]:
+    """Return (name, overrides) of each defence's honest run (a variant outside the matrix), in file order."""
+    seen: dict[str, tuple[str, list[str]]] = {}
+    for variant in experiment.variants:
+        if not variant.matrix and variant.label not in seen:
+            seen[variant.label] = (variant.name, [o for o in run_overrides(experiment, variant, "cvfl", 0, None)
+                                                  if not o.startswith("run.seed=")])
+    return list(seen.values())
+
+
+def run_aggregation_bench(experiment: Experiment, vehicles: int, rounds: int, seed: int) -> list[dict]:
+    """Return, per defence, its aggregation seconds per round at each tier, its round seconds and the share."""
+    rows = []
+    for name, overrides in defences(experiment):
+        config = load_config(None, overrides, vehicles=vehicles, rounds=rounds, seed=seed)
+        with timed_tiers() as seconds:
+            history, _ = run_simulation(config)
+        round_s = sum(m["wall_seconds"] for m in history)
+        rows.append({
+            "defence": name,
+            "mec": config.aggregation.mec,
+            "head": config.aggregation.head,
+            "head_ms_per_round": 1000 * seconds["head"] / len(history),
+            "mec_ms_per_round": 1000 * seconds["mec"] / len(history),
+            "round_s": round_s / len(history),
+            "share": (seconds["head"] + seconds["mec"]) / round_s,
+            "final_test_accuracy": history[-1]["test_accuracy"],
+        })
+    return rows
