@@ -343,21 +343,10 @@ RANDOM_HEADS = f"{Path(__file__).resolve().parents[1] / 'examples' / 'random_hea
 """``run.algorithm`` of the worked plug-in example, by absolute file path."""
 
 
-def _same_metric(a, b) -> bool:
-    """Return whether two metric values are equal: floats up to float noise, lists element by element."""
-    if isinstance(a, list) and isinstance(b, list):
-        return len(a) == len(b) and all(_same_metric(x, y) for x, y in zip(a, b))
-    if isinstance(a, float) or isinstance(b, float):
-        return a == pytest.approx(b, rel=1e-6, abs=1e-7, nan_ok=True)
-    return a == b
-
-
 def assert_same_metrics(networked: list[dict], simulated: list[dict]) -> None:
     """Fail unless both runs have the same rounds with equal values in every field but the wall-clock timings."""
-    from cvfl.server.engine import TIMING_FIELDS
+    from cvfl.server.engine import metric_differences
 
     assert len(networked) == len(simulated)
-    for net, sim in zip(networked, simulated):
-        assert set(net) == set(sim)
-        for key in sorted(set(sim) - set(TIMING_FIELDS)):
-            assert _same_metric(net[key], sim[key]), (sim["round"], key, net[key], sim[key])
+    differences = metric_differences(networked, simulated)
+    assert not differences, differences[:5]  # (round, field, networked, simulated)

@@ -100,3 +100,36 @@ def test_a_host_missing_one_certificate_starts_none_of_its_vehicles(tmp_path):
         assert host.wait(timeout=60) == 2
         assert "vehicle-2" in (tmp_path / "host.log").read_text().strip().splitlines()[-1]
         assert "joined" not in server.log.read_text()  # no vehicle of the host joined: it failed before any did
+
+
+def test_a_hosts_vehicles_download_each_model_once_and_a_failed_download_is_not_kept():
+    import threading
+
+    import numpy as np
+
+    from cvfl.vehicle.host import ModelCache
+
+    cache, calls, started = ModelCache(), [], threading.Event()
+
+    def slow_fetch():
+        calls.append(1)
+        started.set()
+        threading.Event().wait(0.2)  # the others arrive while the first downloads
+        return np.arange(4, dtype=np.float32)
+
+    got = []
+    threads = [threading.Thread(target=lambda: got.append(cache.get(3, 0, slow_fetch))) for _ in range(5)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(calls) == 1 and len(got) == 5 and all(g is got[0] for g in got)
+    with pytest.raises(ValueError):
+        got[0][0] = 9.0  # shared between vehicles: read-only
+    # a download that fails is not remembered: the next vehicle fetches for itself
+    with pytest.raises(RuntimeError):
+        cache.get(3, 1, lambda: (_ for _ in ()).throw(RuntimeError("refused")))
+    assert cache.get(3, 1, lambda: np.zeros(4, np.float32)).sum() == 0
+    # two rounds on, round 3's models are dropped and fetched again if asked
+    cache.get(5, 0, lambda: np.ones(4, np.float32))
+    assert cache.get(3, 0, lambda: np.full(4, 7, np.float32))[0] == 7

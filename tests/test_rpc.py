@@ -4,6 +4,7 @@ Each bad message gets a status a person can act on; the service keeps serving;
 what it aggregates is exactly what it would be without the bad message.
 """
 
+import time
 import grpc
 import numpy as np
 import pytest
@@ -233,7 +234,8 @@ def test_a_bad_submission_to_a_head_is_refused_and_changes_nothing(head, case):
 
 def test_a_vehicle_that_is_not_a_head_refuses_updates(head):
     service, stub, _ = head
-    service.begin(5, None)
+    service.begin(5, None)  # Step 1
+    service.begin(5, pb.Plan(role="direct", model_version=0))  # its plan: it uploads directly, no one's head
     _expect(lambda: _submit(stub, _header(1, round_index=5), _delta(1)), C.PERMISSION_DENIED,
             "vehicle 0 does not collect an update from vehicle 1 now")
 
@@ -262,6 +264,22 @@ def test_head_waits_for_a_member_that_is_still_coming(head):
     sender.join()
     assert list(accepted) == [1]
     assert fedavg([accepted[1]]).num_samples == 200
+
+
+def test_a_member_quicker_than_its_heads_step_1_waits_for_the_heads_plan(head):
+    service, stub, _ = head
+    import threading
+
+    plan = pb.Plan(role="head", model_version=0, members=[pb.MemberSlot(vehicle_id=1, arrival_s=1, deadline_s=2, num_samples=200)])
+    service.plan_wait_s = 5.0
+    service.begin(6, None)  # the head still evaluates (Step 1 of round 6): no one's head yet
+    sender = threading.Thread(target=lambda: stub.Submit(update_chunks(_header(1, round_index=6), _delta(1)), timeout=5))
+    sender.start()
+    time.sleep(0.3)  # the member's update is there before the head has its plan
+    service.begin(6, plan)
+    accepted, _ = service.collect(timeout_s=5.0)
+    sender.join()
+    assert list(accepted) == [1]
 
 
 def test_join_assigns_free_ids_and_fills_in_the_callers_address(grpc_loopback):

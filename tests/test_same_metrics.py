@@ -30,3 +30,16 @@ def test_a_changed_metric_fails_and_is_named(tmp_path):
     result = _check(tmp_path, [{"round": 1, "n_lost": 0}, {"round": 2, "n_lost": 1}],
                     [{"round": 1, "n_lost": 0}, {"round": 2, "n_lost": 2}])
     assert result.returncode == 1 and "round 2: n_lost 1 against 2" in result.stdout
+
+
+def test_networked_and_simulated_rounds_differ_only_beyond_float_noise_and_outside_timings():
+    from cvfl.server.engine import metric_differences
+
+    sim = [{"round": 1, "train_loss": 0.5, "heads": [1, 2], "acc": float("nan"), "wall_seconds": 1.0}]
+    assert metric_differences([{**sim[0], "train_loss": 0.5 + 1e-9, "wall_seconds": 9.0}], sim) == []
+    assert metric_differences([{**sim[0], "heads": [1, 3]}], sim) == [(1, "heads", [1, 3], [1, 2])]
+    assert metric_differences([{**sim[0], "train_loss": 0.51}], sim) == [(1, "train_loss", 0.51, 0.5)]
+    assert [d[:3] for d in metric_differences([{**sim[0], "acc": 0.1}], sim)] == [(1, "acc", 0.1)]  # NaN only equals NaN
+    assert metric_differences([], sim)[0][:2] == (1, "acc")  # a missing round differs in every field
+    missing = {k: v for k, v in sim[0].items() if k != "heads"}
+    assert metric_differences([missing], sim) == [(1, "heads", None, [1, 2])]

@@ -21,6 +21,7 @@ import numpy as np
 
 from cvfl.common.config import Config
 from cvfl.launch import launch
+from cvfl.server.engine import metric_differences
 from cvfl.simulation import run_simulation
 
 _MEMORY = re.compile(r"peak RSS ([0-9.na]+) MiB, PSS ([0-9.na]+) MiB")
@@ -95,4 +96,5 @@ def run_networked_bench(config: Config, per_process: int, baseline_per_process: 
         }
     result["same_heads_every_round"] = all(len({json.dumps(r["cluster_heads"]) for r in rounds}) == 1
                                            for rounds in zip(*runs))
+    result["same_non_timing_metrics"] = not any(metric_differences(run, simulated) for run in runs[1:])
     return result

@@ -73,7 +73,7 @@ def set_flat(model: nn.Module, flat: np.ndarray) -> None:
     expected = sum(p.numel() for p in model.parameters())
     if flat.shape != (expected,):
         raise ValueError(f"parameter vector has shape {flat.shape}, the model needs ({expected},)")
-    source = torch.from_numpy(np.ascontiguousarray(flat, dtype=np.float32))
+    source = torch.from_numpy(np.require(flat, np.float32, ["C", "W"]))  # a read-only (shared) vector is copied
     offset = 0
     with torch.no_grad():
         for p in model.parameters():

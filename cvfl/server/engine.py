@@ -12,6 +12,8 @@ plans, in-process (``cvfl simulate``) or over gRPC (``cvfl-server``).
 
 from __future__ import annotations
 
+import math
+
 import dataclasses
 import time
 from collections.abc import Callable, Sequence
@@ -218,3 +220,27 @@ class RoundEngine:
 
 
 TIMING_FIELDS = ("schedule_seconds", "matching_seconds", "wall_seconds")
+
+
+def same_metric(a, b) -> bool:
+    """Return whether two metric values are equal: floats up to float noise (NaN equals NaN), lists element-wise."""
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(same_metric(x, y) for x, y in zip(a, b))
+    if isinstance(a, float) or isinstance(b, float):
+        if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+            return (math.isnan(a) and math.isnan(b)) or math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-7)
+        return False
+    return a == b
+
+
+def metric_differences(run: list[dict], reference: list[dict]) -> list[tuple[int, str, object, object]]:
+    """Return (round, field, value, reference value) wherever two runs' rounds differ outside the timings;
+    a missing round or field is a difference too."""
+    found = []
+    for index in range(max(len(run), len(reference))):
+        mine = run[index] if index < len(run) else {}
+        theirs = reference[index] if index < len(reference) else {}
+        for key in sorted((set(mine) | set(theirs)) - set(TIMING_FIELDS)):
+            if key not in mine or key not in theirs or not same_metric(mine[key], theirs[key]):
+                found.append((index + 1, key, mine.get(key), theirs.get(key)))
+    return found

@@ -164,7 +164,6 @@ class VehicleSession:
                  shared: SharedData | None = None, config_key: str = "") -> None:
         self.vehicle_id = vehicle_id
         self.tls = tls
-        self._models: dict[tuple[int, int], np.ndarray] = {}  # (round, version) → parameters fetched
         self._heads: dict[tuple[str, int], grpc.Channel] = {}  # (address, head id) → channel to its V2V service
         self.mec = mec
         self.head = head
@@ -173,7 +172,8 @@ class VehicleSession:
         self.time_scale = config.network.time_scale
         torch.set_num_threads(config.training.threads)
         self.algorithm = load_algorithm(config)  # its head tier is what this vehicle runs as cluster-head
-        task, self.agent = (shared or SharedData()).take(
+        self.shared = shared or SharedData()  # with the other vehicles of this process: data set, models fetched
+        task, self.agent = self.shared.take(
             config, config_key, vehicle_id,
             lambda task, data: VehicleAgent(data, task, config.training, config.run.seed,
                                             attack_of(config, vehicle_id, *attack)))
@@ -205,13 +205,9 @@ class VehicleSession:
         return False  # the stream ended without SHUTDOWN: the server went away or ended this session
 
     def _fetch(self, round_index: int, version: int) -> np.ndarray:
-        """Return model ``version`` of the round (fetched once: Step 1 and training use the same), retrying
-        transient refusals within the round's grace."""
-        key = (round_index, version)
-        if key not in self._models:
-            self._models = {k: v for k, v in self._models.items() if k[0] == round_index}  # this round's only
-            self._models[key] = self._fetch_now(round_index, version)
-        return self._models[key]
+        """Return model ``version`` of the round (fetched once per process: Step 1 and training, and the other
+        vehicles here, use the same), retrying transient refusals within the round's grace."""
+        return self.shared.models.get(round_index, version, lambda: self._fetch_now(round_index, version))
 
     def _fetch_now(self, round_index: int, version: int) -> np.ndarray:
         request = pb.FetchModelRequest(protocol_version=PROTOCOL_VERSION, round=round_index, model_version=version)

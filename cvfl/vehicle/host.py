@@ -4,7 +4,8 @@ Each vehicle keeps everything that makes it a vehicle on the wire: its own id (a
 certificate), its own MEC session and its own V2V endpoint. What the process
 shares is what costs memory and start-up time but says nothing about identity:
 the torch import, the data set and the partition every vehicle derives from the
-run's seed (:class:`SharedData`). The server cannot tell a hosted vehicle from a
+run's seed (:class:`SharedData`). The global model of a round is downloaded once per process
+(:class:`ModelCache`), as a host's cache would. The server cannot tell a hosted vehicle from a
 vehicle process.
 """
 
@@ -13,6 +14,8 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Callable, Sequence
+
+import numpy as np
 
 from cvfl.common.config import Config
 from cvfl.common.errors import CvflError
@@ -38,8 +41,43 @@ def parse_vehicle_ids(text: str) -> tuple[int, ...]:
     return tuple(ids)
 
 
+class ModelCache:
+    """The global models of the current rounds, downloaded once for all the vehicles of this process.
+
+    The first vehicle to need (round, version) fetches it over its own session; the
+    others wait for it and share the same read-only array. A failed fetch is not
+    cached: the next vehicle fetches for itself.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._models: dict[tuple[int, int], np.ndarray] = {}
+        self._fetching: dict[tuple[int, int], threading.Lock] = {}
+
+    def get(self, round_index: int, version: int, fetch: Callable[[], np.ndarray]) -> np.ndarray:
+        """Return model ``version`` of ``round_index``, calling ``fetch()`` unless a vehicle here already did."""
+        key = (round_index, version)
+        with self._lock:
+            if key in self._models:
+                return self._models[key]
+            gate = self._fetching.setdefault(key, threading.Lock())
+        with gate:  # one vehicle downloads; the others of this round wait for it
+            with self._lock:
+                if key in self._models:
+                    return self._models[key]
+            params = fetch()
+            params.flags.writeable = False  # shared: a vehicle that wrote into it would change its neighbours'
+            with self._lock:
+                # a slow vehicle may still train on the previous round's model: keep two rounds
+                self._models = {k: v for k, v in self._models.items() if k[0] >= round_index - 1}
+                self._fetching = {k: v for k, v in self._fetching.items() if k[0] >= round_index - 1}
+                self._models[key] = params
+            return params
+
+
 class SharedData:
-    """The task and the partition, loaded once for the ``expected`` vehicles of this process.
+    """The task and the partition, loaded once for the ``expected`` vehicles of this process, and the models
+    they download (:class:`ModelCache`).
 
     Every vehicle takes its own samples; once all have, the data set itself is
     dropped (a task with ``release``), as a single vehicle process does.
@@ -47,6 +85,7 @@ class SharedData:
 
     def __init__(self, expected: int = 1) -> None:
         self.expected = expected
+        self.models = ModelCache()
         self._lock = threading.Lock()
         self._key: str | None = None
         self._task = None

@@ -35,6 +35,7 @@ class HeadService:
         self.plan_wait_s = plan_wait_s
         self._cond = threading.Condition()
         self.round = 0
+        self.planned_round = 0  # the last round whose plan (Step 3) this vehicle has begun, head or not
         self.model_version = -1
         self.slots: dict[int, pb.MemberSlot] = {}
         self.accepted: dict[int, Update] = {}
@@ -47,9 +48,11 @@ class HeadService:
         return [grpc.method_handlers_generic_handler("cvfl.v1.V2V", {"Submit": client_stream(self._submit, pb.Ack, self.gate, "Submit")})]
 
     def begin(self, round_index: int, plan: pb.Plan | None) -> None:
-        """Start a round: as a head with ``plan``'s members, or (None) as no head."""
+        """Start a round: as a head with ``plan``'s members, or (None: Step 1, before the plan) as no head."""
         with self._cond:
             self.round = round_index
+            if plan is not None:
+                self.planned_round = round_index
             is_head = plan is not None and plan.role == "head"
             self.model_version = plan.model_version if is_head else -1
             self.slots = {m.vehicle_id: m for m in plan.members} if is_head else {}
@@ -71,8 +74,9 @@ class HeadService:
         authorize(caller, sender)
         loss = reported_losses(header)[sender]
         with self._cond:
-            # The member may be faster than this head's instruction stream: wait briefly for the plan.
-            self._cond.wait_for(lambda: self.round >= header.round, timeout=self.plan_wait_s)
+            # The member may be faster than this head's instruction stream: wait briefly for the round's plan
+            # (the head may still be in Step 1 of that round, where it is no one's head yet).
+            self._cond.wait_for(lambda: self.planned_round >= header.round, timeout=self.plan_wait_s)
             slot = self._check(header)
         delta = read_tensor()
         with self._cond:
