@@ -115,10 +115,15 @@ def launch(
                 handle.close()
 
 
+AUTO_MAX_PER_PROCESS = 100
+"""``auto`` puts at most this many vehicles in one process: 500 threads to a process thrash (docs/scaling.md)."""
+
+
 def per_process_count(text: str, vehicles: int) -> int:
-    """Return the vehicles per process of ``--per-process``: a positive number, or ``auto`` (spread over the cores)."""
+    """Return the vehicles per process of ``--per-process``: a positive number, or ``auto`` (spread over the cores,
+    at most :data:`AUTO_MAX_PER_PROCESS` to a process)."""
     if text == "auto":
-        return max(1, -(-vehicles // (os.cpu_count() or 1)))
+        return max(1, min(AUTO_MAX_PER_PROCESS, -(-vehicles // (os.cpu_count() or 1))))
     if not text.isdigit() or int(text) < 1:
         raise CvflError(f"--per-process takes a number ≥ 1 or 'auto', got {text!r}")
     return int(text)

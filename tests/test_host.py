@@ -35,6 +35,7 @@ def test_vehicles_are_grouped_consecutively_and_auto_spreads_them_over_the_cores
     assert vehicle_groups(3, 10) == [(0, 2)]
     cores = os.cpu_count() or 1
     assert len(vehicle_groups(30, per_process_count("auto", 30))) == min(cores, 30)
+    assert per_process_count("auto", 5000) == 100  # never hundreds of threads in one process
     assert per_process_count("7", 30) == 7
     for bad in ("0", "-1", "x"):
         with pytest.raises(CvflError, match="--per-process"):
