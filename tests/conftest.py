@@ -21,6 +21,7 @@ from __future__ import annotations
 import functools
 import http.server
 import json
+import signal
 import subprocess
 import threading
 import time
@@ -307,6 +308,23 @@ class CvflServer:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def revoke_mid_run(server: CvflServer, vehicle_id: int, after_round: int = 2) -> dict:
+    """Revoke ``vehicle_id``'s certificate once round ``after_round`` is done, reload the server (SIGHUP), and
+    return the run's summary; fail unless the server ends well and never schedules it again two rounds on."""
+    from cvfl.common import pki
+
+    while server.next("round")["metrics"]["round"] < after_round:
+        pass
+    pki.revoke(server.tls_dir, vehicle_id)
+    server.process.send_signal(signal.SIGHUP)
+    summary = server.next("done")["summary"]
+    assert server.process.wait(timeout=60) == 0
+    later = [m for m in server.metrics() if m["round"] >= after_round + 2]
+    assert later and all(vehicle_id not in {v for v, _ in m["members"]} | set(m["cluster_heads"]) for m in later)
+    assert summary["vehicles_lost"] == 1
+    return summary
 
 
 @pytest.fixture

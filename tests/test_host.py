@@ -5,16 +5,14 @@ from __future__ import annotations
 import json
 import os
 import re
-import signal
 
 import pytest
 
-from cvfl.common import pki
 from cvfl.common.errors import CvflError
 from cvfl.launch import launch, per_process_count, vehicle_groups
 from cvfl.simulation import run_simulation
 from cvfl.vehicle.host import parse_vehicle_ids
-from tests.conftest import CvflServer, assert_same_metrics, blobs_config, one_line_error, run_cli
+from tests.conftest import CvflServer, assert_same_metrics, blobs_config, one_line_error, revoke_mid_run, run_cli
 
 
 @pytest.mark.parametrize("text, ids", [("0-3,7", (0, 1, 2, 3, 7)), ("5", (5,)), ("2-2, 9-10", (2, 9, 10))])
@@ -77,19 +75,11 @@ def test_a_revoked_vehicle_of_a_host_is_cut_off_and_its_neighbours_run_on(tmp_pa
     config = blobs_config("network.grace_s=5", "network.reconnect_s=5", vehicles=3, rounds=6, seed=4)
     with CvflServer(config, tmp_path) as server:
         host = server.start_vehicle(vehicle_ids="0-2", log_name="host.log")
-        while server.next("round")["metrics"]["round"] < 2:
-            pass
-        pki.revoke(server.tls_dir, 1)
-        server.process.send_signal(signal.SIGHUP)
-        summary = server.next("done")["summary"]
-        assert server.process.wait(timeout=60) == 0
+        revoke_mid_run(server, 1)
         assert host.wait(timeout=60) == 2
     log = (tmp_path / "host.log").read_text()
     assert "1 of 3 vehicles failed (vehicle 1:" in log.strip().splitlines()[-1]
     assert "vehicle 0: shutdown" in log and "vehicle 2: shutdown" in log  # the others saw the run to its end
-    later = [m for m in server.metrics() if m["round"] >= 4]
-    assert later and all(1 not in {v for v, _ in m["members"]} | set(m["cluster_heads"]) for m in later)
-    assert summary["vehicles_lost"] == 1
 
 
 @pytest.mark.slow
