@@ -225,7 +225,8 @@ class VehicleSession:
     def _evaluate(self, instruction: pb.Instruction) -> None:
         versions = [self._fetch(instruction.round, v) for v in range(instruction.num_versions)]
         self.head.begin(instruction.round, None)
-        preferences = self.agent.evaluate(self.model, versions)
+        with self.shared.compute:
+            preferences = self.agent.evaluate(self.model, versions)
         feedback = pb.Feedback(
             protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id, round=instruction.round,
             num_samples=self.agent.num_samples, label_histogram=[int(c) for c in self.agent.label_histogram],
@@ -243,7 +244,8 @@ class VehicleSession:
         plan, round_index = instruction.plan, instruction.round
         self.head.begin(round_index, plan)  # before training: members may be quicker than us
         params = self._fetch(round_index, plan.model_version)
-        update, loss = self.agent.train(self.model, params, plan.model_version, round_index)
+        with self.shared.compute:  # one vehicle of this process computes at a time: threads would only contend
+            update, loss = self.agent.train(self.model, params, plan.model_version, round_index)
         header = pb.UpdateHeader(protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id, round=round_index,
                                  model_version=plan.model_version, num_samples=update.num_samples, train_loss=loss)
         if plan.role == "member":

@@ -4,7 +4,9 @@ Each vehicle keeps everything that makes it a vehicle on the wire: its own id (a
 certificate), its own MEC session and its own V2V endpoint. What the process
 shares is what costs memory and start-up time but says nothing about identity:
 the torch import, the data set and the partition every vehicle derives from the
-run's seed (:class:`SharedData`). The global model of a round is downloaded once per process
+run's seed (:class:`SharedData`). They also take turns computing: the vehicles of one
+process train and evaluate one at a time. Threads computing together would only contend
+for the interpreter; a process computes on about one core either way. The global model of a round is downloaded once per process
 (:class:`ModelCache`), as a host's cache would. The server cannot tell a hosted vehicle from a
 vehicle process.
 """
@@ -86,6 +88,7 @@ class SharedData:
     def __init__(self, expected: int = 1) -> None:
         self.expected = expected
         self.models = ModelCache()
+        self.compute = threading.Lock()  # training and evaluation, one vehicle at a time
         self._lock = threading.Lock()
         self._key: str | None = None
         self._task = None
