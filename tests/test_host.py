@@ -124,3 +124,17 @@ def test_a_hosts_vehicles_download_each_model_once_and_a_failed_download_is_not_
     # two rounds on, round 3's models are dropped and fetched again if asked
     cache.get(5, 0, lambda: np.ones(4, np.float32))
     assert cache.get(3, 0, lambda: np.full(4, 7, np.float32))[0] == 7
+
+
+@pytest.mark.slow
+def test_a_host_given_another_vehicles_certificate_under_a_name_starts_none(tmp_path):
+    import shutil
+
+    config = blobs_config(vehicles=3, rounds=1)
+    with CvflServer(config, tmp_path) as server:
+        for suffix in ("crt", "key"):  # vehicle-2.* is really vehicle 1's certificate
+            shutil.copy(server.tls_dir / f"vehicle-1.{suffix}", server.tls_dir / f"vehicle-2.{suffix}")
+        host = server.start_vehicle(vehicle_ids="0-2", log_name="host.log")
+        assert host.wait(timeout=60) == 2
+        assert "names vehicle 1, not 2" in (tmp_path / "host.log").read_text().strip().splitlines()[-1]
+        assert "joined" not in server.log.read_text()

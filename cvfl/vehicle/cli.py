@@ -118,6 +118,10 @@ def _run_host(vehicle_ids: str, tls_options: tuple, common: dict) -> None:
     if cert is not None:
         raise CvflError("--vehicle-ids needs --tls-dir (a certificate per vehicle), not --tls-cert")
     tls = {k: opt.tls_material(*tls_options, k) for k in ids}  # every certificate checked before any vehicle joins
+    for k, material in tls.items():
+        if material is not None and material.vehicle_id != k:
+            raise CvflError(f"vehicle-{k}.crt in {tls_dir} names vehicle {material.vehicle_id}, not {k}: "
+                            f"its id is the one its certificate names")
     shared = SharedData(expected=len(ids))
     processes = {k: VehicleProcess(vehicle_id=k, tls=tls[k], shared=shared, report_memory=False, **common) for k in ids}
     signal.signal(signal.SIGHUP, lambda *_: [p.reload_revocations() for p in processes.values()])
