@@ -361,6 +361,24 @@ def bench_aggregation(
                                        "share": max(r["share"] for r in rows)})
 
 
+@bench_app.command("streams")
+def bench_streams(
+    vehicles: int = typer.Option(5000, min=1, help="Vehicle sessions the load generator opens, one connection each."),
+    rounds: int = typer.Option(3, min=1, help="Step 1 rounds the server runs with every session open."),
+    versions: int = typer.Option(1, min=1, help="Model versions each vehicle fetches before its feedback."),
+    generators: int = typer.Option(2, min=1, help="Load-generator processes the sessions are spread over."),
+    timeout_s: float = typer.Option(300.0, min=1, help="Bound on the whole bench, in seconds."),
+) -> None:
+    """Hold N vehicle sessions on one MEC server over loopback: Step 1 time with all of them, and the server's memory."""
+    from cvfl.bench.streams import run_streams_bench
+
+    result = run_streams_bench(vehicles, rounds, versions, generators, timeout_s)
+    print_key_values(f"MEC server with {vehicles} open vehicle sessions, {rounds} Step 1 rounds", result)
+    if result["connected"] < vehicles or min(result["feedbacks_per_round"], default=0) < vehicles:
+        raise CvflError(f"only {result['connected']} of {vehicles} sessions connected, and "
+                        f"{result['feedbacks_per_round']} reported per round")
+
+
 @bench_app.command("launch")
 def bench_launch(
     vehicles: int = typer.Option(30, help="Vehicle processes."),

@@ -190,16 +190,10 @@ class GrpcLoopback:
 
     def head(self, service, max_message_bytes: int):
         """Return a channel to a cluster-head's V2V ``service`` (a ``HeadService``), served with that limit."""
-        from concurrent.futures import ThreadPoolExecutor
+        from cvfl.common import aio
+        from cvfl.common.wire import server_options
 
-        import grpc
-
-        from cvfl.common.wire import channel_options
-
-        server = grpc.server(ThreadPoolExecutor(4), handlers=service.handlers(),
-                             options=channel_options(max_message_bytes))
-        port = server.add_insecure_port("127.0.0.1:0")
-        server.start()
+        server, port = aio.serve(service.handlers(), "127.0.0.1:0", server_options(max_message_bytes, 64))
         return self._connect(server, port, max_message_bytes)
 
     def close(self) -> None:

@@ -19,9 +19,9 @@ import grpc
 import numpy as np
 import pytest
 
-from cvfl.common import pki
+from cvfl.common import aio, pki
 from cvfl.common.guard import Gate
-from cvfl.common.tls import Tls, bind, open_channel
+from cvfl.common.tls import Tls, open_channel
 from cvfl.common.wire import PROTOCOL_VERSION, channel_options, server_options, update_chunks
 from cvfl.launch import program_command
 from cvfl.simulation import run_simulation
@@ -148,9 +148,7 @@ def test_a_member_refuses_to_upload_to_an_impostor_head(tmp_path):
     service = HeadService(3, 4, LIMIT, plan_wait_s=0.5, gate=Gate(tls=True, max_call_s=10))
     service.begin(1, pb.Plan(role="head", model_version=0, members=[
         pb.MemberSlot(vehicle_id=1, arrival_s=1.0, deadline_s=2.0, num_samples=10)]))
-    head = grpc.server(ThreadPoolExecutor(4), handlers=service.handlers(), options=server_options(LIMIT))
-    port = bind(head, "127.0.0.1:0", impostor)
-    head.start()
+    head, port = aio.serve(service.handlers(), "127.0.0.1:0", server_options(LIMIT, 64), impostor)
     try:
         update = lambda: update_chunks(_header(1), np.ones(4, np.float32))  # noqa: E731
         planned = rpc.V2VStub(_client(f"127.0.0.1:{port}", member, host_name=pki.vehicle_host_name(2)))
@@ -302,9 +300,7 @@ def test_refusals_between_fleet_vehicles_carry_no_run_state(tmp_path):
     service = HeadService(0, 4, LIMIT, plan_wait_s=0.2, gate=Gate(tls=True, max_call_s=10))
     service.begin(7, pb.Plan(role="head", model_version=0, members=[
         pb.MemberSlot(vehicle_id=1, arrival_s=1.0, deadline_s=2.0, num_samples=123)]))
-    head = grpc.server(ThreadPoolExecutor(4), handlers=service.handlers(), options=server_options(LIMIT))
-    port = bind(head, "127.0.0.1:0", Tls.load(pki.vehicle_files(tmp_path, 0)))
-    head.start()
+    head, port = aio.serve(service.handlers(), "127.0.0.1:0", server_options(LIMIT, 64), Tls.load(pki.vehicle_files(tmp_path, 0)))
     try:
         stranger = rpc.V2VStub(_client(f"127.0.0.1:{port}", Tls.load(pki.vehicle_files(tmp_path, 3)),
                                        host_name=pki.vehicle_host_name(0)))
@@ -321,9 +317,7 @@ def test_refusals_between_fleet_vehicles_carry_no_run_state(tmp_path):
 def test_an_update_stream_that_never_sends_is_cancelled(tmp_path):
     pki.create(tmp_path, 2)
     service = HeadService(0, 4, LIMIT, plan_wait_s=0.2, gate=Gate(tls=True, max_call_s=30))
-    head = grpc.server(ThreadPoolExecutor(4), handlers=service.handlers(), options=server_options(LIMIT))
-    port = bind(head, "127.0.0.1:0", Tls.load(pki.vehicle_files(tmp_path, 0)))
-    head.start()
+    head, port = aio.serve(service.handlers(), "127.0.0.1:0", server_options(LIMIT, 64), Tls.load(pki.vehicle_files(tmp_path, 0)))
     never = threading.Event()
 
     def silent():

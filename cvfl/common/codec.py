@@ -34,6 +34,22 @@ def split_chunks(data: bytes, chunk_bytes: int = CHUNK_BYTES) -> Iterator[bytes]
         yield data[start : start + chunk_bytes]
 
 
+def tensor_nbytes(dtype: str, shape: Iterable[int], *, expected_shape: tuple[int, ...] | None = None,
+                  max_bytes: int | None = None) -> int:
+    """Return the byte count a tensor header (dtype, shape) announces; CodecError if it is not acceptable."""
+    if dtype not in ALLOWED_DTYPES:
+        raise CodecError(f"tensor dtype {dtype!r} is not accepted; send one of {', '.join(ALLOWED_DTYPES)}")
+    shape = tuple(int(n) for n in shape)
+    if any(n < 0 for n in shape):
+        raise CodecError(f"tensor shape {shape} has a negative dimension")
+    if expected_shape is not None and shape != tuple(expected_shape):
+        raise CodecError(f"tensor shape {shape} does not match the model's {tuple(expected_shape)}")
+    nbytes = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+    if max_bytes is not None and nbytes > max_bytes:
+        raise CodecError(f"tensor of {nbytes} bytes exceeds the limit of {max_bytes} bytes")
+    return nbytes
+
+
 def from_wire(
     dtype: str,
     shape: Iterable[int],
@@ -44,17 +60,8 @@ def from_wire(
     require_finite: bool = True,
 ) -> np.ndarray:
     """Return the array carried by (dtype, shape, pieces); raise CodecError if it is malformed."""
-    if dtype not in ALLOWED_DTYPES:
-        raise CodecError(f"tensor dtype {dtype!r} is not accepted; send one of {', '.join(ALLOWED_DTYPES)}")
+    expected_bytes = tensor_nbytes(dtype, shape, expected_shape=expected_shape, max_bytes=max_bytes)
     shape = tuple(int(n) for n in shape)
-    if any(n < 0 for n in shape):
-        raise CodecError(f"tensor shape {shape} has a negative dimension")
-    if expected_shape is not None and shape != tuple(expected_shape):
-        raise CodecError(f"tensor shape {shape} does not match the model's {tuple(expected_shape)}")
-    itemsize = np.dtype(dtype).itemsize
-    expected_bytes = int(np.prod(shape, dtype=np.int64)) * itemsize
-    if max_bytes is not None and expected_bytes > max_bytes:
-        raise CodecError(f"tensor of {expected_bytes} bytes exceeds the limit of {max_bytes} bytes")
     buffer = bytearray()
     for piece in pieces:
         buffer += piece

@@ -11,11 +11,12 @@ can keep the worker pool from the rest of the fleet.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import threading
 from collections import Counter
-from collections.abc import Iterator
-from contextlib import contextmanager
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 from dataclasses import dataclass
 
 import grpc
@@ -76,8 +77,8 @@ class Gate:
         """Refuse, from now on, the certificates with these serials (a reloaded revocation list)."""
         self.revoked = revoked
 
-    @contextmanager
-    def admit(self, context: grpc.ServicerContext, method: str) -> Iterator[Caller]:
+    @asynccontextmanager
+    async def admit(self, context: grpc.aio.ServicerContext, method: str) -> AsyncIterator[Caller]:
         """Admit one call of ``method`` for as long as the block runs; Rejected when the caller may not make it."""
         if self.tls:
             vehicle_id, serial = authenticated_vehicle(context, self.revoked)
@@ -94,13 +95,12 @@ class Gate:
                 raise Rejected(grpc.StatusCode.RESOURCE_EXHAUSTED, "too many concurrent calls from this caller")
             self._calls[caller.key] += 1
             self._streams[stream] += 1
-        timer = threading.Timer(self.max_call_s, context.cancel)  # a blocked read or write returns at cancellation
-        timer.daemon = True
-        timer.start()
+        # Whatever the call awaits (a peer that neither sends nor reads), it is cancelled at its budget's end.
+        deadline = asyncio.get_running_loop().call_later(self.max_call_s, asyncio.current_task().cancel)
         try:
             yield caller
         finally:
-            timer.cancel()
+            deadline.cancel()
             with self._lock:
                 self._calls[caller.key] -= 1
                 self._streams[stream] -= 1

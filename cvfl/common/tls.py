@@ -52,7 +52,12 @@ class Tls:
 
 def open_channel(address: str, tls: Tls | None, options: list, host_name: str | None = None) -> grpc.Channel:
     """Return a channel to ``address``: plaintext without ``tls``; else mTLS verifying the peer as ``host_name``
-    (default: the address's host)."""
+    (default: the address's host).
+
+    The channel has a connection of its own: the channels of one process to one address
+    would otherwise share one, and the vehicles a process hosts are separate parties.
+    """
+    options = [*options, ("grpc.use_local_subchannel_pool", 1)]
     if tls is None:
         return grpc.insecure_channel(address, options=options)
     extra = [("grpc.ssl_target_name_override", host_name)] if host_name else []

@@ -5,16 +5,17 @@ the engine and the agents only see numpy arrays and dataclasses.
 
 from __future__ import annotations
 
+import asyncio
+import inspect
 import logging
 import math
-import threading
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterable, Iterator
 
 import grpc
 import numpy as np
 from google.protobuf.message import DecodeError, Message
 
-from cvfl.common.codec import CodecError, from_wire, split_chunks, to_wire
+from cvfl.common.codec import CodecError, from_wire, split_chunks, tensor_nbytes, to_wire
 from cvfl.common.errors import CvflError
 from cvfl.v1 import cvfl_pb2 as pb
 
@@ -47,9 +48,17 @@ def channel_options(max_message_bytes: int) -> list[tuple[str, int]]:
     ]
 
 
-def server_options(max_message_bytes: int) -> list[tuple[str, int]]:
-    """Return a gRPC server's options: :func:`channel_options`, and one server per port (no SO_REUSEPORT)."""
-    return [*channel_options(max_message_bytes), ("grpc.so_reuseport", 0)]
+def server_options(max_message_bytes: int, max_calls: int) -> list[tuple[str, int]]:
+    """Return a gRPC server's options: :func:`channel_options`, one server per port (no SO_REUSEPORT), and room
+    for ``max_calls`` calls arriving at once.
+
+    gRPC's core queues the calls the application has not picked up yet, and past 1,000
+    of them it cancels new ones at random: a fleet's Step 1 burst (every vehicle's
+    FetchModel at once) would lose calls. The callers' budgets (:class:`~cvfl.common.guard.Gate`)
+    already bound how many calls there can be, so the queue may hold them all.
+    """
+    return [*channel_options(max_message_bytes), ("grpc.so_reuseport", 0),
+            ("grpc.server.max_pending_requests", max_calls), ("grpc.server.max_pending_requests_hard_limit", max_calls)]
 
 
 KEEPALIVE_S = 10
@@ -84,46 +93,55 @@ def parse(message_type: type[Message], raw: bytes) -> Message:
         ) from None
 
 
-def _abort(context: grpc.ServicerContext, exc: Rejected) -> None:
+async def _abort(context: grpc.aio.ServicerContext, exc: Rejected) -> None:
     log.info("refused %s: %s", exc.code.name, exc.detail)
-    context.abort(exc.code, exc.detail)
+    await context.abort(exc.code, exc.detail)
+
+
+async def _result(value):
+    return await value if inspect.isawaitable(value) else value
 
 
 def unary(handler: Callable, reply_type: type[Message], gate, method: str) -> grpc.RpcMethodHandler:
-    """Return a unary handler that receives raw bytes, so undecodable requests get our message.
+    """Return an asyncio unary handler that receives raw bytes, so undecodable requests get our message.
 
     ``gate.admit(context, method)`` (a :class:`cvfl.common.guard.Gate`) admits the call first and gives the
-    handler its caller.
+    handler, ``handler(raw, context, caller)`` (a function or a coroutine function), its caller.
     """
 
-    def call(raw: bytes, context: grpc.ServicerContext):
+    async def call(raw: bytes, context: grpc.aio.ServicerContext):
         try:
-            with gate.admit(context, method) as caller:
-                return handler(raw, context, caller)
+            async with gate.admit(context, method) as caller:
+                return await _result(handler(raw, context, caller))
         except Rejected as exc:
-            _abort(context, exc)
+            await _abort(context, exc)
 
     return grpc.unary_unary_rpc_method_handler(call, response_serializer=reply_type.SerializeToString)
 
 
 def client_stream(handler: Callable, reply_type: type[Message], gate, method: str) -> grpc.RpcMethodHandler:
-    def call(raw_iterator: Iterator[bytes], context: grpc.ServicerContext):
+    """Return an asyncio client-stream handler: ``handler(raw_messages, context, caller)`` reads an async iterator."""
+
+    async def call(raw_iterator: AsyncIterator[bytes], context: grpc.aio.ServicerContext):
         try:
-            with gate.admit(context, method) as caller:
-                return handler(raw_iterator, context, caller)
+            async with gate.admit(context, method) as caller:
+                return await _result(handler(raw_iterator, context, caller))
         except Rejected as exc:
-            _abort(context, exc)
+            await _abort(context, exc)
 
     return grpc.stream_unary_rpc_method_handler(call, response_serializer=reply_type.SerializeToString)
 
 
 def server_stream(handler: Callable, reply_type: type[Message], gate, method: str) -> grpc.RpcMethodHandler:
-    def call(raw: bytes, context: grpc.ServicerContext):
+    """Return an asyncio server-stream handler: ``handler(raw, context, caller)`` is an async generator."""
+
+    async def call(raw: bytes, context: grpc.aio.ServicerContext):
         try:
-            with gate.admit(context, method) as caller:
-                yield from handler(raw, context, caller)
+            async with gate.admit(context, method) as caller:
+                async for reply in handler(raw, context, caller):
+                    yield reply
         except Rejected as exc:
-            _abort(context, exc)
+            await _abort(context, exc)
 
     return grpc.unary_stream_rpc_method_handler(call, response_serializer=reply_type.SerializeToString)
 
@@ -143,46 +161,48 @@ FIRST_CHUNK_S = 10.0
 """Wall-clock seconds a receiver waits for the first chunk of an update stream before cancelling it."""
 
 
-def read_update(
-    raw_iterator: Iterable[bytes], num_parameters: int, max_bytes: int, context: grpc.ServicerContext | None = None,
-) -> tuple[pb.UpdateHeader, Callable[[], np.ndarray]]:
-    """Return the header of a streamed update and a function that reads and validates its tensor.
+async def read_update(
+    raw_iterator: AsyncIterator[bytes], num_parameters: int, max_bytes: int,
+) -> tuple[pb.UpdateHeader, Callable[[], Awaitable[np.ndarray]]]:
+    """Return the header of a streamed update and a coroutine function that reads and validates its tensor.
 
     The caller checks the header (round, sender, duplicates) before paying for the data.
-    With ``context``, a stream whose header does not come within :data:`FIRST_CHUNK_S` is cancelled.
+    A stream whose header does not come within :data:`FIRST_CHUNK_S` is refused ``CANCELLED``;
+    one that sends more than its header announces is cut off there, not read to its end.
     """
-    iterator = iter(raw_iterator)
-    timer = threading.Timer(FIRST_CHUNK_S, context.cancel) if context is not None else None
-    if timer is not None:
-        timer.daemon = True
-        timer.start()
+    iterator = aiter(raw_iterator)
     try:
-        first = parse(pb.UpdateChunk, next(iterator))
-    except StopIteration:
+        first = parse(pb.UpdateChunk, await asyncio.wait_for(anext(iterator), FIRST_CHUNK_S))
+    except StopAsyncIteration:
         raise Rejected(grpc.StatusCode.INVALID_ARGUMENT, "empty update stream: send a header chunk first") from None
-    finally:
-        if timer is not None:
-            timer.cancel()
+    except TimeoutError:
+        raise Rejected(grpc.StatusCode.CANCELLED, f"no header chunk within {FIRST_CHUNK_S:g} s") from None
     if not first.HasField("header"):
         raise Rejected(grpc.StatusCode.INVALID_ARGUMENT, "the first chunk of an update must carry its header")
     header = first.header
 
-    def pieces() -> Iterator[bytes]:
-        yield first.data
-        for raw in iterator:
+    def invalid(exc: CodecError) -> Rejected:
+        return Rejected(grpc.StatusCode.INVALID_ARGUMENT, f"update from vehicle {header.vehicle_id}: {exc}")
+
+    async def tensor() -> np.ndarray:
+        dtype, shape = header.tensor.dtype, header.tensor.shape
+        try:
+            expected = tensor_nbytes(dtype, shape, expected_shape=(num_parameters,), max_bytes=max_bytes)
+        except CodecError as exc:
+            raise invalid(exc) from None
+        pieces, size = [first.data], len(first.data)
+        async for raw in iterator:
+            if size > expected:
+                break  # from_wire names the excess
             chunk = parse(pb.UpdateChunk, raw)
             if chunk.HasField("header"):
                 raise Rejected(grpc.StatusCode.INVALID_ARGUMENT, "only the first chunk of an update may carry a header")
-            yield chunk.data
-
-    def tensor() -> np.ndarray:
+            pieces.append(chunk.data)
+            size += len(chunk.data)
         try:
-            return from_wire(
-                header.tensor.dtype, header.tensor.shape, pieces(),
-                expected_shape=(num_parameters,), max_bytes=max_bytes,
-            )
+            return from_wire(dtype, shape, pieces, expected_shape=(num_parameters,), max_bytes=max_bytes)
         except CodecError as exc:
-            raise Rejected(grpc.StatusCode.INVALID_ARGUMENT, f"update from vehicle {header.vehicle_id}: {exc}") from None
+            raise invalid(exc) from None
 
     return header, tensor
 

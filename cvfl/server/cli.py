@@ -121,7 +121,7 @@ def _serve(cfg, listen: str, outputs, events: bool, tls) -> None:
         emit({"event": "done", "summary": summary}, f"done: final test_accuracy {summary['final_test_accuracy']:.4f}; outputs in {out}/")
     finally:
         fleet.shutdown()
-        server.stop(grace=2.0).wait()
+        server.stop(grace=2.0)
         log.info(memory_line("server"))
 
 

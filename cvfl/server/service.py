@@ -16,19 +16,21 @@ vehicles stays in the server's log.
 
 from __future__ import annotations
 
+import asyncio
 import logging
-import queue
 import threading
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass, field
 
 import grpc
 import numpy as np
 
+from cvfl.common import aio
 from cvfl.common.aggregation import Update
+from cvfl.common.aio import AsyncServer, event_loop
 from cvfl.common.errors import QuorumLost
 from cvfl.common.guard import CALLS_PER_CALLER, Caller, Gate, authorize
-from cvfl.common.tls import Tls, bind
+from cvfl.common.tls import Tls
 from cvfl.common.wire import (
     PROTOCOL_VERSION,
     Rejected,
@@ -52,14 +54,27 @@ log = logging.getLogger("cvfl.server")
 
 @dataclass
 class VehicleLink:
-    """A joined vehicle: where its V2V service listens, and its instruction queue."""
+    """A joined vehicle: where its V2V service listens, and its instruction queue (read on the service loop)."""
 
     vehicle_id: int
     v2v_address: str
     serial: int | None = None  # its certificate's, with TLS (revocation closes the session)
-    instructions: queue.Queue = field(default_factory=queue.Queue)
+    instructions: asyncio.Queue = field(default_factory=asyncio.Queue)
     connected: bool = False  # subscribed now
     gone: bool = False  # its subscription ended: the id is free again
+
+    def send(self, instruction: pb.Instruction | None) -> None:
+        """Queue ``instruction`` for the vehicle's stream (None ends the stream); from any thread."""
+        send_all([(self, instruction)])
+
+
+def send_all(instructions: Sequence[tuple[VehicleLink, pb.Instruction | None]]) -> None:
+    """Queue each (link, instruction) pair, in one hand-over to the service loop; from any thread."""
+    def put() -> None:
+        for link, instruction in instructions:
+            link.instructions.put_nowait(instruction)
+
+    event_loop().call_soon_threadsafe(put)
 
 
 class RemoteFleet:
@@ -78,6 +93,7 @@ class RemoteFleet:
         self.max_bytes = max_message_bytes
         self._cond = threading.Condition()
         self.links: dict[int, VehicleLink] = {}
+        self._live: set[int] = set()  # the ids whose session is connected now
         self.round = 0
         self.phase = "idle"  # "feedback" | "train"
         self.versions: list[np.ndarray] = []
@@ -86,6 +102,7 @@ class RemoteFleet:
         self.samples: dict[int, int] = {}  # from Step 1, used to check head sample totals
         self.plans: dict[int, VehiclePlan] = {}
         self.uploads: dict[int, Upload] = {}  # this round's uploads, on time or not, by sender
+        self._awaiting: set[int] = set()  # connected vehicles whose feedback or upload the round still waits for
         self.time_scale = time_scale  # network.time_scale: vehicles wait the emulated durations × this
         self.on_plan = on_plan  # called with each RoundPlan before its instructions go out
         self.on_join = on_join  # called with the id of each vehicle that (re)subscribes
@@ -137,7 +154,7 @@ class RemoteFleet:
         return pb.JoinReply(protocol_version=PROTOCOL_VERSION, config_toml=self.config_toml,
                             num_parameters=self.num_parameters, vehicle_id=vehicle_id)
 
-    def _subscribe(self, raw: bytes, context, caller: Caller) -> Iterator[pb.Instruction]:
+    async def _subscribe(self, raw: bytes, context, caller: Caller) -> AsyncIterator[pb.Instruction]:
         request = parse(pb.SubscribeRequest, raw)
         check_protocol(request.protocol_version, f"vehicle {request.vehicle_id}")
         authorize(caller, request.vehicle_id)
@@ -148,14 +165,13 @@ class RemoteFleet:
             if link.gone:  # each session starts with a Join: no stale wake-up of an ended stream lingers in its queue
                 raise Rejected(grpc.StatusCode.FAILED_PRECONDITION, f"vehicle {link.vehicle_id}: call Join first")
             link.connected = True
+            self._live.add(link.vehicle_id)
             self._cond.notify_all()
         if self.on_join is not None:
             self.on_join(request.vehicle_id)
-        # When the stream ends (vehicle gone), wake the queue so this thread returns.
-        context.add_callback(lambda: link.instructions.put(None))
-        try:
+        try:  # a stream that ends (the vehicle gone) cancels this coroutine at its await
             while True:
-                instruction = link.instructions.get()
+                instruction = await link.instructions.get()
                 if instruction is None:
                     return
                 instruction.protocol_version = PROTOCOL_VERSION
@@ -163,15 +179,17 @@ class RemoteFleet:
                 if instruction.kind == pb.Instruction.SHUTDOWN:
                     # Hold the stream until the vehicle closes it: that is its acknowledgement,
                     # so the server does not stop while SHUTDOWN is still on a slow link.
-                    link.instructions.get()
+                    await link.instructions.get()
                     return
         finally:
             with self._cond:
                 link.connected, link.gone = False, True
+                self._live.discard(link.vehicle_id)
+                self._awaiting.discard(link.vehicle_id)
                 self._cond.notify_all()
             log.info("vehicle %d disconnected", link.vehicle_id)
 
-    def _fetch_model(self, raw: bytes, context, caller: Caller) -> Iterator[pb.TensorChunk]:
+    async def _fetch_model(self, raw: bytes, context, caller: Caller) -> AsyncIterator[pb.TensorChunk]:
         request = parse(pb.FetchModelRequest, raw)
         check_protocol(request.protocol_version, "vehicle")
         with self._cond:
@@ -185,7 +203,8 @@ class RemoteFleet:
             chunks = self._chunks.get(request.model_version)
             if chunks is None:  # serialized once per round and version, however many vehicles fetch it
                 chunks = self._chunks[request.model_version] = list(tensor_chunks(self.versions[request.model_version]))
-        yield from chunks
+        for chunk in chunks:
+            yield chunk
 
     def _check_round(self, round_index: int) -> None:
         if round_index < self.round:
@@ -217,11 +236,11 @@ class RemoteFleet:
             self.feedbacks[request.vehicle_id] = Feedback(
                 request.vehicle_id, int(request.num_samples), histogram, float(request.batch_seconds), preferences)
             self.samples[request.vehicle_id] = int(request.num_samples)
-            self._cond.notify_all()
+            self._arrived(request.vehicle_id)
         return pb.Ack(detail="feedback recorded", protocol_version=PROTOCOL_VERSION)
 
-    def _upload(self, raw_iterator, context, caller: Caller) -> pb.Ack:
-        header, read_tensor = read_update(raw_iterator, self.num_parameters, self.max_bytes, context)
+    async def _upload(self, raw_iterator, context, caller: Caller) -> pb.Ack:
+        header, read_tensor = await read_update(raw_iterator, self.num_parameters, self.max_bytes)
         sender = header.vehicle_id
         check_protocol(header.protocol_version, f"vehicle {sender}")
         authorize(caller, sender)
@@ -252,14 +271,14 @@ class RemoteFleet:
             if not set(losses) <= {sender, *plan.members}:
                 raise Rejected(grpc.StatusCode.INVALID_ARGUMENT,
                                f"member losses name vehicles outside the cluster of {sender}")
-        delta = read_tensor()  # outside the lock: the data may be large
+        delta = await read_tensor()  # outside the lock: the data arrives at the sender's pace
         with self._cond:
             if sender in self.uploads or self.plans.get(sender) is not plan:
                 raise Rejected(grpc.StatusCode.ALREADY_EXISTS, f"vehicle {sender} already uploaded in round {header.round}")
             # kept even when late: settle() refuses it, and its losses still count (its vehicles trained)
             self.uploads[sender] = Upload(sender, Update(delta, int(header.num_samples), plan.model_version),
                                           contributors, losses, rejected_members)
-            self._cond.notify_all()
+            self._arrived(sender)
             if not on_time(plan.arrival_s, plan.deadline_s):
                 raise Rejected(grpc.StatusCode.DEADLINE_EXCEEDED,
                                f"deadline missed: vehicle {sender}'s upload arrives at emulated {plan.arrival_s:.3f} s, "
@@ -286,7 +305,7 @@ class RemoteFleet:
     def wait_for_vehicles(self, count: int, timeout_s: float) -> list[int]:
         """Return the ids of connected vehicles once ``count`` are connected or the timeout passes."""
         with self._cond:
-            self._cond.wait_for(lambda: len(self._connected()) >= count, timeout=timeout_s)
+            self._cond.wait_for(lambda: len(self._live) >= count, timeout=timeout_s)
             return self._connected()
 
     def vehicles_lost(self) -> int:
@@ -295,7 +314,7 @@ class RemoteFleet:
             return sum(1 for link in self.links.values() if not link.connected)
 
     def _connected(self) -> list[int]:
-        return sorted(k for k, link in self.links.items() if link.connected)
+        return sorted(self._live)
 
     def feedback(self, round_index: int, versions: Sequence[np.ndarray]) -> list[Feedback]:
         with self._cond:
@@ -303,12 +322,11 @@ class RemoteFleet:
             self._set_versions(versions)
             self.feedbacks = {}
             targets = self._connected()
-            for k in targets:
-                self.links[k].instructions.put(pb.Instruction(kind=pb.Instruction.EVALUATE, round=round_index,
-                                                              num_versions=len(versions)))
-            done = lambda: all(k in self.feedbacks or not self.links[k].connected for k in targets)  # noqa: E731
-            self._cond.wait_for(done, timeout=self.grace_s)
-            self.phase = "idle"
+            self._awaiting = set(targets)
+            send_all([(self.links[k], pb.Instruction(kind=pb.Instruction.EVALUATE, round=round_index,
+                                                     num_versions=len(versions))) for k in targets])
+            self._cond.wait_for(lambda: not self._awaiting, timeout=self.grace_s)
+            self.phase, self._awaiting = "idle", set()
             return [self.feedbacks[k] for k in sorted(self.feedbacks)]
 
     def _set_versions(self, versions: Sequence[np.ndarray]) -> None:
@@ -330,27 +348,22 @@ class RemoteFleet:
             self.on_plan(plan)
         self.open_round(plan, versions)
         with self._cond:
-            for p in plan.vehicles:
-                link = self.links.get(p.vehicle_id)
-                if link is not None and link.connected:
-                    link.instructions.put(pb.Instruction(kind=pb.Instruction.TRAIN, round=plan.round_index,
-                                                         plan=self._plan_message(p)))
+            send_all([(self.links[p.vehicle_id], pb.Instruction(kind=pb.Instruction.TRAIN, round=plan.round_index,
+                                                                plan=self._plan_message(p)))
+                      for p in plan.vehicles if self._is_connected(p.vehicle_id)])
             senders = uploaders(plan)
-
-            def done() -> bool:
-                return all(p.vehicle_id in self.uploads or not self._is_connected(p.vehicle_id) for p in senders)
-
+            self._awaiting = {p.vehicle_id for p in senders if self._is_connected(p.vehicle_id)}
             # The round's emulated timeline (scaled, when processes wait it) plus the grace.
             ends = [min(p.arrival_s, p.deadline_s) for p in senders]
             emulated_s = max((e for e in ends if np.isfinite(e)), default=0.0)
-            self._cond.wait_for(done, timeout=self.time_scale * emulated_s + self.grace_s)
-            self.phase = "idle"
+            self._cond.wait_for(lambda: not self._awaiting, timeout=self.time_scale * emulated_s + self.grace_s)
+            self.phase, self._awaiting = "idle", set()
             return settle(plan, self.uploads)
 
     def _await_quorum(self, round_index: int) -> None:
         """Raise QuorumLost unless ``quorum`` vehicles are connected (or come back within the grace)."""
         with self._cond:
-            if self._cond.wait_for(lambda: len(self._connected()) >= self.quorum, timeout=self.grace_s):
+            if self._cond.wait_for(lambda: len(self._live) >= self.quorum, timeout=self.grace_s):
                 return
             connected = len(self._connected())
         raise QuorumLost(f"quorum lost in round {round_index}: {connected} of {self.max_vehicles} vehicles connected, "
@@ -362,8 +375,14 @@ class RemoteFleet:
         with self._cond:
             cut = sorted(k for k, link in self.links.items() if link.serial in revoked and link.connected)
             for k in cut:
-                self.links[k].instructions.put(None)
+                self.links[k].send(None)
         return cut
+
+    def _arrived(self, vehicle_id: int) -> None:
+        """Under the lock: ``vehicle_id``'s feedback or upload is in; wake the engine once the last one is."""
+        self._awaiting.discard(vehicle_id)
+        if not self._awaiting:
+            self._cond.notify_all()
 
     def _is_connected(self, vehicle_id: int) -> bool:
         link = self.links.get(vehicle_id)
@@ -384,11 +403,9 @@ class RemoteFleet:
     def shutdown(self) -> None:
         """Tell every connected vehicle to stop; return once all closed their stream (or the grace passed)."""
         with self._cond:
-            for link in self.links.values():
-                link.instructions.put(pb.Instruction(kind=pb.Instruction.SHUTDOWN, round=self.round))
-            self._cond.wait_for(lambda: not self._connected(), timeout=self.grace_s)
-            for link in self.links.values():
-                link.instructions.put(None)  # release any stream still held
+            send_all([(link, pb.Instruction(kind=pb.Instruction.SHUTDOWN, round=self.round)) for link in self.links.values()])
+            self._cond.wait_for(lambda: not self._live, timeout=self.grace_s)
+            send_all([(link, None) for link in self.links.values()])  # release any stream still held
 
 
 def peer_host(peer: str) -> str:
@@ -397,20 +414,12 @@ def peer_host(peer: str) -> str:
     return address.rsplit(":", 1)[0]
 
 
-def serve(fleet: RemoteFleet, listen: str, max_message_bytes: int, tls: Tls | None = None,
-          extra_workers: int = 16) -> tuple[grpc.Server, int]:
-    """Start the gRPC server on ``listen`` (port 0 = any free port, over mTLS with ``tls``); return it and the port.
+def serve(fleet: RemoteFleet, listen: str, max_message_bytes: int, tls: Tls | None = None) -> tuple[AsyncServer, int]:
+    """Start the MEC service on ``listen`` (port 0 = any free port, over mTLS with ``tls``); return it and the port.
 
-    The pool has a worker for every call the fleet's vehicles may hold at once (their
-    session and :data:`~cvfl.common.guard.CALLS_PER_CALLER` more each); calls beyond the
-    pool are refused, not queued. CvflError when the port is taken (one server per port).
+    It serves on this process's asyncio loop (:mod:`cvfl.common.aio`): an open stream
+    costs a coroutine, not a thread, so the fleet's size bounds nothing but memory.
+    CvflError when the port is taken (one server per port).
     """
-    from concurrent.futures import ThreadPoolExecutor
-
-    workers = fleet.max_vehicles * (CALLS_PER_CALLER + 1) + extra_workers
-    server = grpc.server(ThreadPoolExecutor(max_workers=workers), handlers=fleet.handlers(),
-                         options=server_options(max_message_bytes), maximum_concurrent_rpcs=workers)
-    port = bind(server, listen, tls)
-    server.start()
-    return server, port
-
+    calls = fleet.max_vehicles * (CALLS_PER_CALLER + 1) + 16  # every session and its budget of calls at once
+    return aio.serve(fleet.handlers(), listen, server_options(max_message_bytes, calls), tls)

@@ -11,20 +11,20 @@ import json
 import logging
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
 
 import grpc
 import numpy as np
 import torch
 
 from cvfl.common.aggregation import reweighted
+from cvfl.common.aio import AsyncServer
 from cvfl.common.attacks import attack_of
 from cvfl.common.config import Config, loads_config
 from cvfl.common.errors import CvflError
 from cvfl.common.memory import memory_line
 from cvfl.common.guard import Gate
 from cvfl.common.pki import vehicle_host_name
-from cvfl.common.tls import Tls, bind, open_channel
+from cvfl.common.tls import Tls, open_channel
 from cvfl.common.wire import PROTOCOL_VERSION, channel_options, check_reply, read_tensor, server_options, update_chunks
 from cvfl.rounds.algorithm import aggregate_cluster, load_algorithm
 from cvfl.v1 import cvfl_pb2 as pb
@@ -43,7 +43,7 @@ TRANSIENT = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED, grp
              grpc.StatusCode.CANCELLED)
 """Refusals a vehicle retries: the server is away, busy, or cut the call short."""
 
-V2V_WORKERS = 64
+V2V_CALLS = 64
 """Calls a head's V2V service serves at once (each member may hold one upload stream)."""
 
 MAX_BYTES = 4 * 1024 * 1024
@@ -81,10 +81,9 @@ class VehicleProcess:
         channel = open_channel(self.server_address, self.tls, channel_options(MAX_BYTES))
         mec = rpc.MecStub(channel)
         # The V2V port is bound before joining (its address is announced at join) and serves once we know who we are.
-        v2v = grpc.server(ThreadPoolExecutor(max_workers=V2V_WORKERS), options=server_options(MAX_BYTES),
-                          maximum_concurrent_rpcs=V2V_WORKERS)
+        v2v = AsyncServer(server_options(MAX_BYTES, V2V_CALLS), maximum_concurrent_rpcs=V2V_CALLS)
         try:
-            port = bind(v2v, self.v2v_listen, self.tls)
+            port = v2v.bind(self.v2v_listen, self.tls)
             host = self.v2v_listen.rsplit(":", 1)[0]
             address = self.v2v_advertise or f"{host}:0"
             if address.endswith(":0"):  # the port this vehicle bound (many vehicles of one host share its address)
@@ -104,7 +103,7 @@ class VehicleProcess:
                                   revoked=self.tls.revoked() if self.tls else frozenset())
             head = HeadService(vehicle_id, num_parameters, MAX_BYTES, plan_wait_s=config.network.grace_s / 2,
                                gate=self.head_gate)
-            v2v.add_generic_rpc_handlers(head.handlers())
+            v2v.add_handlers(head.handlers())
             v2v.start()
             session = VehicleSession(vehicle_id, config, mec, head, num_parameters, self.tls, self.attack,
                                      self.shared, reply.config_toml)

@@ -16,6 +16,7 @@ import threading
 import grpc
 
 from cvfl.common.aggregation import Update
+from cvfl.common.aio import Signal
 from cvfl.common.guard import Caller, Gate, authorize
 from cvfl.common.wire import PROTOCOL_VERSION, Rejected, check_protocol, client_stream, read_update, reported_losses
 from cvfl.rounds.timeline import on_time
@@ -33,7 +34,8 @@ class HeadService:
         self.num_parameters = num_parameters
         self.max_bytes = max_message_bytes
         self.plan_wait_s = plan_wait_s
-        self._cond = threading.Condition()
+        self._cond = threading.Condition()  # the session's thread begins and collects, the service loop submits
+        self._planned = Signal()  # wakes submissions waiting for this round's plan
         self.round = 0
         self.planned_round = 0  # the last round whose plan (Step 3) this vehicle has begun, head or not
         self.model_version = -1
@@ -59,6 +61,7 @@ class HeadService:
             self.accepted, self.losses, self.resolved = {}, {}, set()
             self.open = is_head
             self._cond.notify_all()
+        self._planned.notify()
 
     def collect(self, timeout_s: float) -> tuple[dict[int, Update], dict[int, float]]:
         """Return the accepted members' updates and every arrived member's loss, once all are resolved or the wait ends."""
@@ -67,18 +70,18 @@ class HeadService:
             self.open = False  # later submissions are refused: the aggregate is being made
             return dict(self.accepted), dict(self.losses)
 
-    def _submit(self, raw_iterator, context, caller: Caller) -> pb.Ack:
-        header, read_tensor = read_update(raw_iterator, self.num_parameters, self.max_bytes, context)
+    async def _submit(self, raw_iterator, context, caller: Caller) -> pb.Ack:
+        header, read_tensor = await read_update(raw_iterator, self.num_parameters, self.max_bytes)
         sender = header.vehicle_id
         check_protocol(header.protocol_version, f"vehicle {sender}")
         authorize(caller, sender)
         loss = reported_losses(header)[sender]
+        # The member may be faster than this head's instruction stream: wait briefly for the round's plan
+        # (the head may still be in Step 1 of that round, where it is no one's head yet).
+        await self._planned.wait_for(lambda: self.planned_round >= header.round, self.plan_wait_s)
         with self._cond:
-            # The member may be faster than this head's instruction stream: wait briefly for the round's plan
-            # (the head may still be in Step 1 of that round, where it is no one's head yet).
-            self._cond.wait_for(lambda: self.planned_round >= header.round, timeout=self.plan_wait_s)
             slot = self._check(header)
-        delta = read_tensor()
+        delta = await read_tensor()
         with self._cond:
             self._check(header)
             self.resolved.add(sender)
