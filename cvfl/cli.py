@@ -368,11 +368,13 @@ def bench_streams(
     versions: int = typer.Option(1, min=1, help="Model versions each vehicle fetches before its feedback."),
     generators: int = typer.Option(2, min=1, help="Load-generator processes the sessions are spread over."),
     timeout_s: float = typer.Option(300.0, min=1, help="Bound on the whole bench, in seconds."),
+    fetch: bool = typer.Option(True, help="Each vehicle downloads every version before its feedback (--no-fetch: "
+                                          "it reports at once, to see what the downloads cost)."),
 ) -> None:
     """Hold N vehicle sessions on one MEC server over loopback: Step 1 time with all of them, and the server's memory."""
     from cvfl.bench.streams import run_streams_bench
 
-    result = run_streams_bench(vehicles, rounds, versions, generators, timeout_s)
+    result = run_streams_bench(vehicles, rounds, versions, generators, timeout_s, fetch)
     print_key_values(f"MEC server with {vehicles} open vehicle sessions, {rounds} Step 1 rounds", result)
     if result["connected"] < vehicles or min(result["feedbacks_per_round"], default=0) < vehicles:
         raise CvflError(f"only {result['connected']} of {vehicles} sessions connected, and "

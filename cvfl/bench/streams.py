@@ -68,7 +68,7 @@ def _server(vehicles: int, rounds: int, versions: int, timeout_s: float, port_ou
         result_out.send(result)
 
 
-async def _vehicle(address: str, vehicle_id: int, gate: asyncio.Semaphore) -> None:
+async def _vehicle(address: str, vehicle_id: int, gate: asyncio.Semaphore, fetch: bool) -> None:
     import grpc
 
     from cvfl.common.wire import PROTOCOL_VERSION, channel_options
@@ -88,7 +88,7 @@ async def _vehicle(address: str, vehicle_id: int, gate: asyncio.Semaphore) -> No
                 return
             if instruction.kind != pb.Instruction.EVALUATE:
                 continue
-            for version in range(instruction.num_versions):
+            for version in range(instruction.num_versions if fetch else 0):
                 async for _ in stub.FetchModel(pb.FetchModelRequest(protocol_version=PROTOCOL_VERSION,
                                                                     round=instruction.round, model_version=version)):
                     pass
@@ -97,20 +97,23 @@ async def _vehicle(address: str, vehicle_id: int, gate: asyncio.Semaphore) -> No
                 label_histogram=[1] * 10, batch_seconds=0.01, preferences=[0.5] * instruction.num_versions))
 
 
-def _generator(address: str, ids: list[int], timeout_s: float) -> None:
+def _generator(address: str, ids: list[int], timeout_s: float, fetch: bool) -> None:
     """A load-generator process: the vehicles ``ids``, each on its own connection, until SHUTDOWN or the timeout."""
     _raise_open_files_limit(len(ids) + 256)
 
     async def main() -> None:
         gate = asyncio.Semaphore(CONNECTING_AT_ONCE)
-        await asyncio.wait_for(asyncio.gather(*(_vehicle(address, k, gate) for k in ids)), timeout_s)
+        await asyncio.wait_for(asyncio.gather(*(_vehicle(address, k, gate, fetch) for k in ids)), timeout_s)
 
     asyncio.run(main())
 
 
 def run_streams_bench(vehicles: int = 5000, rounds: int = 3, versions: int = 1, generators: int = 1,
-                      timeout_s: float = 300.0) -> dict:
-    """Return the server's connect time, Step 1 time and feedback count per round, and its memory."""
+                      timeout_s: float = 300.0, fetch: bool = True) -> dict:
+    """Return the server's connect time, Step 1 time and feedback count per round, and its memory.
+
+    ``fetch=False``: the vehicles report without downloading the versions, to see what the downloads cost.
+    """
     context = multiprocessing.get_context("spawn")
     port_in, port_out = context.Pipe(duplex=False)
     result_in, result_out = context.Pipe(duplex=False)
@@ -121,7 +124,7 @@ def run_streams_bench(vehicles: int = 5000, rounds: int = 3, versions: int = 1, 
         server.kill()
         raise RuntimeError("the bench's server did not start within 60 s")
     address = f"127.0.0.1:{port_in.recv()}"
-    loads = [context.Process(target=_generator, args=(address, ids.tolist(), timeout_s), daemon=True)
+    loads = [context.Process(target=_generator, args=(address, ids.tolist(), timeout_s, fetch), daemon=True)
              for ids in np.array_split(np.arange(vehicles), generators)]
     for load in loads:
         load.start()
