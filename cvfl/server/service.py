@@ -418,8 +418,10 @@ def serve(fleet: RemoteFleet, listen: str, max_message_bytes: int, tls: Tls | No
     """Start the MEC service on ``listen`` (port 0 = any free port, over mTLS with ``tls``); return it and the port.
 
     It serves on this process's asyncio loop (:mod:`cvfl.common.aio`): an open stream
-    costs a coroutine, not a thread, so the fleet's size bounds nothing but memory.
-    CvflError when the port is taken (one server per port).
+    costs a coroutine, not a thread. It holds at most the calls the fleet's vehicles may
+    hold at once (a session and :data:`~cvfl.common.guard.CALLS_PER_CALLER` more each);
+    calls beyond are refused, not queued. CvflError when the port is taken (one server per port).
     """
     calls = fleet.max_vehicles * (CALLS_PER_CALLER + 1) + 16  # every session and its budget of calls at once
-    return aio.serve(fleet.handlers(), listen, server_options(max_message_bytes, calls), tls)
+    return aio.serve(fleet.handlers(), listen, server_options(max_message_bytes, calls), tls,
+                     maximum_concurrent_rpcs=calls)
