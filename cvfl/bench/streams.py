@@ -17,12 +17,12 @@ from __future__ import annotations
 
 import asyncio
 import multiprocessing
-import re
 import resource
 import time
-from pathlib import Path
 
 import numpy as np
+
+from cvfl.common.memory import memory_mib
 
 PARAMETERS = 1_000
 """Parameters of the model the vehicles fetch: small, so that the sessions, not the bytes, are what is measured."""
@@ -35,12 +35,6 @@ def _raise_open_files_limit(needed: int) -> None:
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     if soft < needed:
         resource.setrlimit(resource.RLIMIT_NOFILE, (min(hard, max(needed, soft)), hard))
-
-
-def _rss_mib() -> dict[str, float]:
-    status = Path("/proc/self/status").read_text()
-    return {name: int(re.search(rf"{field}:\s+(\d+) kB", status).group(1)) / 1024
-            for name, field in (("rss_mib", "VmRSS"), ("peak_rss_mib", "VmHWM"))}
 
 
 def _server(vehicles: int, rounds: int, versions: int, timeout_s: float, port_out, result_out) -> None:
@@ -61,7 +55,7 @@ def _server(vehicles: int, rounds: int, versions: int, timeout_s: float, port_ou
             feedback = fleet.feedback(r, models)
             result["rounds"].append({"feedback_s": time.perf_counter() - start, "feedbacks": len(feedback),
                                      "cpu_s": time.process_time() - cpu})
-        result |= _rss_mib()
+        result |= memory_mib()
     finally:
         fleet.shutdown()
         server.stop(grace=1.0)

@@ -60,7 +60,6 @@ class VehicleLink:
     v2v_address: str
     serial: int | None = None  # its certificate's, with TLS (revocation closes the session)
     instructions: asyncio.Queue = field(default_factory=asyncio.Queue)
-    connected: bool = False  # subscribed now
     gone: bool = False  # its subscription ended: the id is free again
 
     def send(self, instruction: pb.Instruction | None) -> None:
@@ -146,7 +145,7 @@ class RemoteFleet:
                 raise Rejected(grpc.StatusCode.INVALID_ARGUMENT,
                                f"vehicle id {vehicle_id} is out of range: this run has ids 0..{self.max_vehicles - 1}")
             old = self.links.get(vehicle_id)
-            if old is not None and old.connected:  # a restarted vehicle is admitted once its old stream is gone
+            if old is not None and vehicle_id in self._live:  # a restarted vehicle is admitted once its old stream is gone
                 raise Rejected(grpc.StatusCode.ALREADY_EXISTS, f"vehicle {vehicle_id} has a live session already")
             self.links[vehicle_id] = VehicleLink(vehicle_id, f"{host}:{port}", caller.serial)
             self._cond.notify_all()
@@ -160,11 +159,10 @@ class RemoteFleet:
         authorize(caller, request.vehicle_id)
         with self._cond:
             link = self._known(request.vehicle_id)
-            if link.connected:
+            if link.vehicle_id in self._live:
                 raise Rejected(grpc.StatusCode.ALREADY_EXISTS, f"vehicle {link.vehicle_id} has a live session already")
             if link.gone:  # each session starts with a Join: no stale wake-up of an ended stream lingers in its queue
                 raise Rejected(grpc.StatusCode.FAILED_PRECONDITION, f"vehicle {link.vehicle_id}: call Join first")
-            link.connected = True
             self._live.add(link.vehicle_id)
             self._cond.notify_all()
         if self.on_join is not None:
@@ -183,7 +181,7 @@ class RemoteFleet:
                     return
         finally:
             with self._cond:
-                link.connected, link.gone = False, True
+                link.gone = True
                 self._live.discard(link.vehicle_id)
                 self._awaiting.discard(link.vehicle_id)
                 self._cond.notify_all()
@@ -311,7 +309,7 @@ class RemoteFleet:
     def vehicles_lost(self) -> int:
         """Return how many joined vehicles are not connected now (died, or went away, and did not come back)."""
         with self._cond:
-            return sum(1 for link in self.links.values() if not link.connected)
+            return len(self.links) - len(self._live)
 
     def _connected(self) -> list[int]:
         return sorted(self._live)
@@ -373,7 +371,7 @@ class RemoteFleet:
         """Refuse these certificate serials from now on and end their sessions; return the vehicles cut off."""
         self.gate.revoke(revoked)
         with self._cond:
-            cut = sorted(k for k, link in self.links.items() if link.serial in revoked and link.connected)
+            cut = sorted(k for k, link in self.links.items() if link.serial in revoked and k in self._live)
             for k in cut:
                 self.links[k].send(None)
         return cut
@@ -385,8 +383,7 @@ class RemoteFleet:
             self._cond.notify_all()
 
     def _is_connected(self, vehicle_id: int) -> bool:
-        link = self.links.get(vehicle_id)
-        return link is not None and link.connected
+        return vehicle_id in self._live
 
     def _plan_message(self, p: VehiclePlan) -> pb.Plan:
         head = self.links.get(p.head_id)
