@@ -354,3 +354,32 @@ def test_anchored_without_a_kept_input_anchors_on_the_median():
         RobustParams(min_cosine=1.5)
     with pytest.raises(ValueError, match="keep names"):
         robust_aggregate("anchored", honest, keep=frozenset({5}))
+
+
+def test_anchored_against_a_trusted_anchor_needs_no_honest_majority():
+    root = np.array([1.0, 0.0, 0.0], np.float32)  # the MEC's own update on its root set
+    honest = Update(np.array([1.0, 0.5, 0.0], np.float32), 10)           # cos 0.89, norm 1.1 × the anchor's: in
+    flipped = [Update(np.array([-1.0, -0.1 * i, 0.0], np.float32), 10) for i in range(3)]  # the majority: out
+    result = robust_aggregate("anchored", [*flipped, honest], RobustParams(), anchor=root)
+    assert result.accepted == (3,)
+    np.testing.assert_array_equal(result.update.delta, honest.delta)
+    # against the median, the same majority would win
+    assert robust_aggregate("anchored", [*flipped, honest], RobustParams()).accepted == (0, 1, 2)
+    # a single input is judged too: no free pass for the lone uploader of a round
+    lone = robust_aggregate("anchored", [flipped[0]], RobustParams(), anchor=root)
+    assert lone.accepted == ()
+    # nothing like the anchor: nothing moves the model
+    assert not lone.update.delta.any() and lone.update.num_samples == 10
+    too_long = robust_aggregate("anchored", [Update(np.array([3.5, 0.0, 0.0], np.float32), 10)], RobustParams(),
+                                anchor=root)
+    assert too_long.accepted == () and too_long.scores[0] == pytest.approx(0.0)
+
+
+def test_a_trusted_anchor_is_checked_and_read_by_anchored_only():
+    updates = [Update(np.ones(3, np.float32), 10)]
+    with pytest.raises(ValueError, match="only the anchored rule"):
+        robust_aggregate("flame", updates, anchor=np.ones(3))
+    with pytest.raises(ValueError, match="shape"):
+        robust_aggregate("anchored", updates, anchor=np.ones(4))
+    with pytest.raises(ValueError, match="non-finite"):
+        robust_aggregate("anchored", updates, anchor=np.array([1.0, np.nan, 0.0]))

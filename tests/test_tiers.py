@@ -188,3 +188,20 @@ def test_a_suspect_is_a_vehicle_judged_against_in_most_of_its_verdicts():
     assert suspects(history) == frozenset({2, 4, 9})
     assert suspects(history, rate=0.8) == frozenset({9})
     assert suspects(history[:1]) == frozenset({9})  # judged once is not enough to be named, capped is
+
+
+def test_the_mec_judges_against_its_own_update_when_it_has_one():
+    versions = (np.zeros(16, np.float32), np.ones(16, np.float32))
+    honest = _received(1, 1, 0)
+    flipped = [Received(k, Update(-honest.update.delta * (1 + k), 10, 1), (k,)) for k in (1, 2)]
+    config = blobs_config("aggregation.mec=anchored", "aggregation.root_samples=50")
+    (_, moved), rejected = mec_apply(config, versions, [honest, *flipped], reference={1: honest.update.delta})
+    assert rejected == (1, 2)
+    np.testing.assert_allclose(moved, versions[1] + honest.update.delta, rtol=1e-6)
+    # all of them unlike the reference: the version stays where it is, every sender named
+    (_, kept), rejected = mec_apply(config, versions, flipped, reference={1: honest.update.delta})
+    np.testing.assert_array_equal(kept, versions[1])
+    assert rejected == (1, 2)
+    # without a reference the majority wins (the median anchor)
+    _, rejected = mec_apply(config, versions, [honest, *flipped])
+    assert rejected == (0,)

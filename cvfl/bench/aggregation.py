@@ -4,7 +4,8 @@ Each defence of an experiment (by default ``robustness``: its honest runs, one p
 defence label) is run with ``cvfl simulate`` while both tiers are timed: every
 cluster-head's aggregate (:func:`~cvfl.server.algorithms.tiers.head_aggregate`) and
 the MEC's (:func:`~cvfl.server.algorithms.tiers.mec_apply`), wherever the built-in
-algorithms call them. The share is their total time over the run's total round wall
+algorithms call them, and the MEC's training on its root set
+(:class:`~cvfl.server.reference.ReferenceTrainer`) when its rule has one. The share is their total time over the run's total round wall
 time. Plain FedAvg, measured in the same process, is the baseline.
 """
 
@@ -19,6 +20,7 @@ from cvfl.experiments.schema import Experiment, run_overrides
 from cvfl.server.algorithms import cvfl as cvfl_algorithm
 from cvfl.server.algorithms import tiers
 from cvfl.server.algorithms import vanilla
+from cvfl.server.reference import ReferenceTrainer
 from cvfl.simulation import run_simulation
 
 _CALLERS = (cvfl_algorithm, vanilla)  # the modules that call the two tiers by name
@@ -43,6 +45,8 @@ def timed_tiers() -> Iterator[dict[str, float]]:
         if function is not getattr(tiers, name):
             raise RuntimeError(f"{module.__name__}.{name} is not {tiers.__name__}.{name}: the bench would miss it")
         setattr(module, name, timed(function, "head" if name == "head_aggregate" else "mec"))
+    originals.append((ReferenceTrainer, "__call__", ReferenceTrainer.__call__))  # the root set's training: the MEC's
+    ReferenceTrainer.__call__ = timed(ReferenceTrainer.__call__, "mec")
     try:
         yield seconds
     finally:

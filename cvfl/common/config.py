@@ -193,6 +193,8 @@ class AggregationConfig:
     noise: float = 0.0  # flame at the MEC: Gaussian noise of std noise × the norm bound, seeded per round
     min_cosine: float = 0.0  # anchored: the least cosine of an accepted update to the anchor (a head: its own)
     norm_ratio: float = 3.0  # anchored: the largest norm of an accepted update, as a multiple of the anchor's
+    # anchored at the MEC: its anchor is its own update on this many training samples drawn by seed (0: the median)
+    root_samples: int = 0
     # a sample claim enters the weights as at most claim_cap × the round's median claim (0: unbounded)
     claim_cap: float = 3.0
     # a batch time enters the schedule as at least batch_floor × the round's median (0: no floor)
@@ -397,6 +399,11 @@ def validate(config: Config) -> Config:
         raise ConfigError(f"aggregation.min_cosine = {config.aggregation.min_cosine} must be in [-1, 1] (a cosine)")
     if not 0 <= config.aggregation.quarantine_rate <= 1:
         raise ConfigError(f"aggregation.quarantine_rate = {config.aggregation.quarantine_rate} must be in [0, 1] (a share)")
+    if config.aggregation.root_samples < 0:
+        raise ConfigError(f"aggregation.root_samples = {config.aggregation.root_samples} must be >= 0 (0: no root set)")
+    if config.aggregation.root_samples and config.aggregation.mec != "anchored":
+        raise ConfigError(f"aggregation.root_samples = {config.aggregation.root_samples} anchors the MEC's "
+                          f"'anchored' rule; aggregation.mec is {config.aggregation.mec!r}")
     if not config.aggregation.norm_ratio > 0:
         raise ConfigError(f"aggregation.norm_ratio = {config.aggregation.norm_ratio} must be > 0")
     if config.data.min_shards > config.data.max_shards:

@@ -18,12 +18,17 @@ more suspicious):
   USENIX Security 2022): HDBSCAN on cosine distances keeps the majority cluster, whose
   members are clipped, averaged and noised; score = cosine distance to that cluster's
   medoid. It rejects by direction: a scaled copy of an honest update is kept and clipped.
-- ``anchored``: the inputs are judged against an anchor: the mean of those in ``keep``
-  (at a cluster-head: its own update, the one it knows to be honest), else their
-  coordinate-wise median. An input is accepted when its cosine to the anchor is at least
-  ``min_cosine`` and its norm at most ``norm_ratio`` × the anchor's norm (without a kept
-  input: the median norm); the accepted are averaged as in eq. 1. Score = cosine
-  distance to the anchor. A zero update (a free rider's) has no direction: rejected.
+- ``anchored``: the inputs are judged against an anchor: a trusted update given as
+  ``anchor`` (at the MEC: its own, trained on a small root set, as FLTrust's server
+  update: Cao et al., "FLTrust: Byzantine-robust federated learning via trust
+  bootstrapping", NDSS 2021), else the mean of those in ``keep`` (at a cluster-head: its
+  own update, the one it knows to be honest), else their coordinate-wise median. An
+  input is accepted when its cosine to the anchor is at least ``min_cosine`` and its norm
+  at most ``norm_ratio`` × the anchor's norm (without a trusted or kept input: the median
+  norm); the accepted are averaged as in eq. 1. Score = cosine distance to the anchor. A
+  zero update (a free rider's) has no direction: rejected. Against a trusted anchor the
+  rule needs no honest majority: when nothing fits, nothing is accepted and the
+  aggregate is the zero update.
 
 :func:`bound_claims` and :func:`floor_seconds` bound what a vehicle reports about
 itself (its sample count, which is its FedAvg weight, and its compute time).
@@ -85,12 +90,14 @@ def robust_aggregate(
     params: RobustParams = RobustParams(),
     rng: np.random.Generator | None = None,
     keep: frozenset[int] = frozenset(),
+    anchor: np.ndarray | None = None,
 ) -> RobustResult:
     """Return the aggregate of ``updates`` under ``rule`` (one of :data:`RULES`).
 
     The inputs at the indices in ``keep`` are accepted whatever the rule's verdict (a
-    cluster-head keeps its own update; the MEC judges it). A single update is
-    returned as it is (accepted, score 0, no noise). Float64
+    cluster-head keeps its own update; the MEC judges it). ``anchor`` is a trusted
+    update, which only ``anchored`` reads (and then judges even a single input). Any
+    other single update is returned as it is (accepted, score 0, no noise). Float64
     accumulation, float32 result. ``rng`` is needed only by ``flame`` with ``noise > 0``.
     Raises ValueError on an unknown rule, an empty list, mixed model versions or shapes,
     non-finite values, or ``flame`` with noise and no ``rng``.
@@ -103,6 +110,10 @@ def robust_aggregate(
     n = len(updates)
     if not set(keep) <= set(range(n)):
         raise ValueError(f"keep names inputs {sorted(set(keep) - set(range(n)))} of {n}")
+    if anchor is not None and rule != "anchored":
+        raise ValueError(f"only the anchored rule takes a trusted anchor, not {rule!r}")
+    if anchor is not None:
+        return _anchored(updates, deltas, np.linalg.norm(deltas, axis=1), params, keep, _trusted(anchor, deltas))
     if n == 1:
         return RobustResult(updates[0], (0,), np.zeros(1))
     everyone = tuple(range(n))
@@ -205,10 +216,23 @@ def _krum(updates: Sequence[Update], deltas: np.ndarray, tolerated: int, keep: f
     return RobustResult(fedavg([updates[i] for i in accepted]), accepted, scores)
 
 
+def _trusted(anchor: np.ndarray, deltas: np.ndarray) -> np.ndarray:
+    """Return a trusted anchor as float64, after checking it against the inputs."""
+    vector = np.asarray(anchor, dtype=np.float64)
+    if vector.shape != deltas.shape[1:]:
+        raise ValueError(f"the anchor has shape {vector.shape}, the updates {deltas.shape[1:]}")
+    if not np.isfinite(vector).all():
+        raise ValueError("the anchor holds non-finite values")
+    return vector
+
+
 def _anchored(updates: Sequence[Update], deltas: np.ndarray, norms: np.ndarray, params: RobustParams,
-              keep: frozenset[int]) -> RobustResult:
+              keep: frozenset[int], trusted: np.ndarray | None = None) -> RobustResult:
     """Return the FedAvg of the inputs close enough in direction and norm to the anchor (see the module doc)."""
-    if keep:
+    if trusted is not None:
+        anchor = trusted
+        anchor_norm = float(np.linalg.norm(anchor))
+    elif keep:
         anchor = deltas[sorted(keep)].mean(axis=0)
         anchor_norm = float(np.linalg.norm(anchor))
     else:
@@ -219,9 +243,11 @@ def _anchored(updates: Sequence[Update], deltas: np.ndarray, norms: np.ndarray, 
         cosine = np.where((norms > 0) & (length > 0), deltas @ anchor / (norms * length), -np.inf)
     fits = (cosine >= params.min_cosine) & (norms <= params.norm_ratio * anchor_norm)
     accepted = tuple(sorted({int(i) for i in np.flatnonzero(fits)} | keep))
+    scores = np.clip(1.0 - np.where(np.isfinite(cosine), cosine, 0.0), 0.0, 2.0)
+    if not accepted and trusted is not None:  # nothing like the trusted update: nothing moves the model
+        return RobustResult(_update(np.zeros(deltas.shape[1]), sum(u.num_samples for u in updates), updates), (), scores)
     if not accepted:  # nothing resembles the anchor (e.g. a zero median): no update to trust over the rest
         accepted = tuple(range(len(updates)))
-    scores = np.clip(1.0 - np.where(np.isfinite(cosine), cosine, 0.0), 0.0, 2.0)
     return RobustResult(fedavg([updates[i] for i in accepted]), accepted, scores)
 
 

@@ -123,6 +123,7 @@ class RoundOutcome:
     lost: list[int] = field(default_factory=list)  # planned vehicles whose training did not reach the MEC
     train_loss: dict[int, float] = field(default_factory=dict)  # per vehicle whose update reached a receiver
     round_index: int = 0  # the round it settles (seeds the MEC's noise, if its rule adds any)
+    reference: dict[int, np.ndarray] = field(default_factory=dict)  # per version: the MEC's own Δ on its root set
 
 
 def uploaders(plan: RoundPlan) -> Sequence[VehiclePlan]:

@@ -46,6 +46,9 @@ class Fleet(Protocol):
 
 
 TestEvaluator = Callable[[Sequence[np.ndarray], np.ndarray], float]
+# (versions, the versions that received updates, round, median claim) -> {version: the MEC's own Δ}
+# (cvfl.server.reference)
+Reference = Callable[[Sequence[np.ndarray], set[int], int, int], dict[int, np.ndarray]]
 
 
 @dataclass
@@ -78,6 +81,7 @@ class RoundEngine:
         initial_params: np.ndarray,
         model_bits: int,
         test_accuracy: TestEvaluator,
+        reference: Reference | None = None,
     ) -> None:
         self.config = config
         self.world = world
@@ -86,6 +90,7 @@ class RoundEngine:
         self.algorithm = algorithm
         self.model_bits = int(model_bits)
         self.test_accuracy = test_accuracy
+        self.reference = reference
         self.state = EngineState(algorithm.init(initial_params), np.zeros(config.run.vehicles))
 
     def run(self, on_round: Callable[[dict], None] | None = None, first_round: int = 1) -> list[dict]:
@@ -110,6 +115,11 @@ class RoundEngine:
         # planned on the estimates, delivered on the trajectory (SUMO worlds; unchanged otherwise)
         plan, mobility = deliver(plan, self.world.trajectory(round_index - 1))
         outcome = self.fleet.execute(plan, self.state.versions)
+        if self.reference is not None and outcome.received:  # the MEC's own update, its rule's trusted anchor
+            wanted = {r.update.model_version for r in outcome.received}
+            median = int(np.median([f.num_samples for f in feedback]))  # the claims as bounded for the planner
+            outcome = dataclasses.replace(outcome, reference=self.reference(self.state.versions, wanted, round_index,
+                                                                            median))
         algorithm_state = self.algorithm.aggregate(self.state.algorithm, info, outcome)
         self.state = EngineState(algorithm_state, self._aged(outcome),
                                  (*self.state.elapsed_history, self._round_duration(plan)))

@@ -28,6 +28,7 @@ from cvfl.common.world import World, WorldParams
 from cvfl.rounds.algorithm import Algorithm, load_algorithm
 from cvfl.server.detection import detection_scores
 from cvfl.server.engine import TIMING_FIELDS, Fleet, RoundEngine
+from cvfl.server.reference import ReferenceTrainer
 from cvfl.server.outputs import RunOutputs
 
 
@@ -88,6 +89,7 @@ class RunSetup:
     initial_params: np.ndarray
     model_bits: int
     evaluator: GroupTestEvaluator
+    reference: ReferenceTrainer | None = None  # the MEC's own update on its root set (aggregation.root_samples)
 
 
 def prepare_run(config: Config) -> RunSetup:
@@ -99,14 +101,15 @@ def prepare_run(config: Config) -> RunSetup:
     population = make_population(config, task)
     model = task.build_model()
     bits = config.radio.model_size_bits or serialized_size_bits(model)
+    reference = ReferenceTrainer(config, task, model) if config.aggregation.root_samples else None
     return RunSetup(task, population, algorithm, model, get_flat(model), bits,
-                    GroupTestEvaluator(task, population, model))
+                    GroupTestEvaluator(task, population, model), reference)
 
 
 def build_engine(config: Config, setup: RunSetup, fleet: Fleet) -> RoundEngine:
     """Return the round engine of ``config`` driving ``fleet``."""
     return RoundEngine(config, make_world(config), fleet, setup.algorithm, setup.initial_params, setup.model_bits,
-                       setup.evaluator)
+                       setup.evaluator, setup.reference)
 
 
 def summarize(history: Sequence[dict], wall_seconds: float, vehicles_joined: int | None = None,

@@ -211,7 +211,8 @@ class Cvfl:
             if not updates:
                 return state
             # eq. 1 (or the configured robust rule), per model version
-            versions, rejected = mec_apply(self.config, state.versions, outcome.received, outcome.round_index)
+            versions, rejected = mec_apply(self.config, state.versions, outcome.received, outcome.round_index,
+                                           outcome.reference)
             judged, against = self._verdicts(state, outcome, rejected)
             return replace(state, versions=versions, rejected=rejected, verdicts=judged, verdicts_against=against,
                            rejection_streaks=self._streaks(state, outcome, rejected))

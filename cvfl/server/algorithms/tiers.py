@@ -9,7 +9,7 @@ as the wire refuses it between processes.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -40,9 +40,10 @@ def head_aggregate(config: Config, updates: Sequence[Update]) -> ClusterAggregat
 
 
 def mec_apply(config: Config, versions: Sequence[np.ndarray], received: Sequence[Received],
-              round_index: int = 0) -> tuple[tuple[np.ndarray, ...], tuple[int, ...]]:
+              round_index: int = 0, reference: Mapping[int, np.ndarray] | None = None) -> tuple[tuple[np.ndarray, ...], tuple[int, ...]]:
     """Return every model version moved by the MEC's rule over its own received updates (second tier), and
-    the senders whose updates the rule left out (sorted). FLAME's noise is drawn from the round's stream."""
+    the senders whose updates the rule left out (sorted). FLAME's noise is drawn from the round's stream;
+    ``reference`` holds the MEC's own update per version, the trusted anchor of ``anchored`` (when given)."""
     result, rejected = list(versions), set()
     for version in sorted({r.update.model_version for r in received}):
         if not 0 <= version < len(result):
@@ -54,7 +55,8 @@ def mec_apply(config: Config, versions: Sequence[np.ndarray], received: Sequence
         if not finite:
             continue
         noise = rng(config.run.seed, "aggregation-noise", round_index, version)
-        outcome = robust_aggregate(config.aggregation.mec, [r.update for r in finite], robust_params(config, True), noise)
+        outcome = robust_aggregate(config.aggregation.mec, [r.update for r in finite], robust_params(config, True), noise,
+                                   anchor=(reference or {}).get(version))
         rejected |= {r.sender_id for i, r in enumerate(finite) if i not in outcome.accepted}
         result[version] = (result[version].astype(np.float64) + outcome.update.delta).astype(np.float32)
     return tuple(result), tuple(sorted(rejected))

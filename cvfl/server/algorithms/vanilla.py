@@ -68,7 +68,8 @@ class Vanilla:
         return head_aggregate(self.config, updates)  # no heads are planned; kept so every algorithm can serve a cluster
 
     def aggregate(self, state: AlgorithmState, info: PlanInfo, outcome: RoundOutcome) -> AlgorithmState:
-        versions, rejected = mec_apply(self.config, state.versions, outcome.received, outcome.round_index)
+        versions, rejected = mec_apply(self.config, state.versions, outcome.received, outcome.round_index,
+                                           outcome.reference)
         return replace(state, versions=versions, rejected=rejected)
 
     def observe(self, state: AlgorithmState, local_accuracy_mean: float) -> AlgorithmState:
