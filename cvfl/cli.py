@@ -370,11 +370,13 @@ def bench_streams(
     timeout_s: float = typer.Option(300.0, min=1, help="Bound on the whole bench, in seconds."),
     fetch: bool = typer.Option(True, help="Each vehicle downloads every version before its feedback (--no-fetch: "
                                           "it reports at once, to see what the downloads cost)."),
+    parameters: int = typer.Option(1000, min=1, help="Parameters of the model (float32). Versions of 64 KiB in all "
+                                                     "travel inside EVALUATE; larger ones are fetched."),
 ) -> None:
     """Hold N vehicle sessions on one MEC server over loopback: Step 1 time with all of them, and the server's memory."""
     from cvfl.bench.streams import run_streams_bench
 
-    result = run_streams_bench(vehicles, rounds, versions, generators, timeout_s, fetch)
+    result = run_streams_bench(vehicles, rounds, versions, generators, timeout_s, fetch, parameters)
     print_key_values(f"MEC server with {vehicles} open vehicle sessions, {rounds} Step 1 rounds", result)
     if result["connected"] < vehicles or min(result["feedbacks_per_round"], default=0) < vehicles:
         raise CvflError(f"only {result['connected']} of {vehicles} sessions connected, and "

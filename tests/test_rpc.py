@@ -296,3 +296,56 @@ def test_join_assigns_free_ids_and_fills_in_the_callers_address(grpc_loopback):
     assert fleet.links[1].v2v_address == "10.0.0.9:7000"  # an explicit address is kept
     _expect(lambda: stub.Join(pb.JoinRequest(protocol_version=1, vehicle_id=0, v2v_address="nowhere")),
             C.INVALID_ARGUMENT, "host:port")
+
+
+@pytest.mark.parametrize("parameters, inline", [(P, True), (20_000, False)])  # 256 B, or 80 KB > 64 KiB
+def test_step_1_carries_small_models_inside_evaluate_and_leaves_large_ones_to_fetch(grpc_loopback, parameters, inline):
+    import threading
+
+    from cvfl.common.wire import read_tensor
+
+    limit = 1 << 20
+    fleet = RemoteFleet("", parameters, 10, vehicles=1, grace_s=10.0, max_message_bytes=limit)
+    stub = rpc.MecStub(grpc_loopback.mec(fleet, limit))
+    stub.Join(pb.JoinRequest(protocol_version=1, vehicle_id=0, v2v_address="127.0.0.1:9000"))
+    stream = stub.Subscribe(pb.SubscribeRequest(protocol_version=1, vehicle_id=0), timeout=20)
+    fleet.wait_for_vehicles(1, 10)
+    versions = [_delta(1, parameters), _delta(2, parameters)]
+    got = []
+    step_1 = threading.Thread(target=lambda: got.extend(fleet.feedback(1, versions)))
+    step_1.start()
+    evaluate = next(stream)
+    assert evaluate.kind == pb.Instruction.EVALUATE and evaluate.num_versions == 2
+    assert len(evaluate.models) == (2 if inline else 0)
+    if inline:
+        carried = [read_tensor([chunk], parameters) for chunk in evaluate.models]
+    else:
+        carried = [read_tensor(stub.FetchModel(pb.FetchModelRequest(protocol_version=1, round=1, model_version=v)),
+                               parameters) for v in range(2)]
+    for sent, received in zip(versions, carried):
+        np.testing.assert_array_equal(sent, received)
+    stub.ReportFeedback(pb.Feedback(protocol_version=1, vehicle_id=0, round=1, num_samples=10,
+                                    label_histogram=[1] * 10, batch_seconds=0.01, preferences=[0.5, 0.5]))
+    step_1.join(10)
+    assert [f.vehicle_id for f in got] == [0]
+    stream.cancel()
+
+
+def test_a_vehicle_refuses_an_evaluate_whose_models_do_not_match_its_versions():
+    from types import SimpleNamespace
+
+    from cvfl.common.errors import CvflError
+    from cvfl.common.wire import tensor_chunks
+    from cvfl.vehicle.client import VehicleSession
+
+    session = SimpleNamespace(num_parameters=P)
+    evaluate = pb.Instruction(kind=pb.Instruction.EVALUATE, round=1, num_versions=2,
+                              models=list(tensor_chunks(_delta(1))))
+    with pytest.raises(CvflError, match="carries 1 models for 2 versions"):
+        VehicleSession._sources(session, evaluate)
+    evaluate.num_versions = 1
+    (source,) = VehicleSession._sources(session, evaluate)
+    np.testing.assert_array_equal(source(), _delta(1))
+    evaluate.models[0].header.shape[:] = [P + 1]  # a tensor of another model
+    with pytest.raises(CvflError, match="cannot use: tensor shape"):
+        VehicleSession._sources(session, evaluate)[0]()

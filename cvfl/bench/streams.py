@@ -3,8 +3,9 @@
 A server process runs the MEC service (:class:`~cvfl.server.service.RemoteFleet`,
 on its asyncio loop) for N vehicles. Load-generator processes open the N vehicle
 sessions over loopback, each on its own connection as a real vehicle would: Join,
-a Subscribe stream held open, and at every EVALUATE a FetchModel of each version and
-a ReportFeedback. The server then runs Step 1 ``rounds`` times, and reports, per
+a Subscribe stream held open, and at every EVALUATE a ReportFeedback, after a
+FetchModel of each version unless the EVALUATE carried the versions (models of at most
+:data:`~cvfl.server.service.INLINE_MODEL_BYTES` do). The server then runs Step 1 ``rounds`` times, and reports, per
 round, the seconds from sending EVALUATE to the last feedback and how many arrived,
 and its own memory (current and peak RSS) with every session open.
 
@@ -25,7 +26,7 @@ import numpy as np
 from cvfl.common.memory import memory_mib
 
 PARAMETERS = 1_000
-"""Parameters of the model the vehicles fetch: small, so that the sessions, not the bytes, are what is measured."""
+"""Parameters of the model, by default: small, so that the sessions, not the bytes, are what is measured."""
 
 CONNECTING_AT_ONCE = 256
 """Joins a generator has in flight at once (the rest queue behind them), as vehicles arriving over time would."""
@@ -37,18 +38,19 @@ def _raise_open_files_limit(needed: int) -> None:
         resource.setrlimit(resource.RLIMIT_NOFILE, (min(hard, max(needed, soft)), hard))
 
 
-def _server(vehicles: int, rounds: int, versions: int, timeout_s: float, port_out, result_out) -> None:
+def _server(vehicles: int, rounds: int, versions: int, parameters: int, timeout_s: float, port_out,
+            result_out) -> None:
     """The server process: serve N sessions, run Step 1 ``rounds`` times, report times and memory."""
     from cvfl.server.service import RemoteFleet, serve
 
     _raise_open_files_limit(2 * vehicles + 256)
-    fleet = RemoteFleet("", PARAMETERS, 10, vehicles, grace_s=timeout_s, max_message_bytes=4 << 20)
+    fleet = RemoteFleet("", parameters, 10, vehicles, grace_s=timeout_s, max_message_bytes=4 << 20)
     server, port = serve(fleet, "127.0.0.1:0", 4 << 20)
     port_out.send(port)
     started = time.perf_counter()
     connected = len(fleet.wait_for_vehicles(vehicles, timeout_s))
     result = {"connected": connected, "connect_s": time.perf_counter() - started, "rounds": []}
-    models = [np.full(PARAMETERS, v, np.float32) for v in range(versions)]
+    models = [np.full(parameters, v, np.float32) for v in range(versions)]
     try:
         for r in range(1, rounds + 1):
             start, cpu = time.perf_counter(), time.process_time()
@@ -82,7 +84,7 @@ async def _vehicle(address: str, vehicle_id: int, gate: asyncio.Semaphore, fetch
                 return
             if instruction.kind != pb.Instruction.EVALUATE:
                 continue
-            for version in range(instruction.num_versions if fetch else 0):
+            for version in range(instruction.num_versions if fetch and not instruction.models else 0):
                 async for _ in stub.FetchModel(pb.FetchModelRequest(protocol_version=PROTOCOL_VERSION,
                                                                     round=instruction.round, model_version=version)):
                     pass
@@ -103,15 +105,16 @@ def _generator(address: str, ids: list[int], timeout_s: float, fetch: bool) -> N
 
 
 def run_streams_bench(vehicles: int = 5000, rounds: int = 3, versions: int = 1, generators: int = 1,
-                      timeout_s: float = 300.0, fetch: bool = True) -> dict:
+                      timeout_s: float = 300.0, fetch: bool = True, parameters: int = PARAMETERS) -> dict:
     """Return the server's connect time, Step 1 time and feedback count per round, and its memory.
 
     ``fetch=False``: the vehicles report without downloading the versions, to see what the downloads cost.
+    ``parameters``: the model's size; above INLINE_MODEL_BYTES in all, every vehicle fetches every version.
     """
     context = multiprocessing.get_context("spawn")
     port_in, port_out = context.Pipe(duplex=False)
     result_in, result_out = context.Pipe(duplex=False)
-    server = context.Process(target=_server, args=(vehicles, rounds, versions, timeout_s, port_out, result_out),
+    server = context.Process(target=_server, args=(vehicles, rounds, versions, parameters, timeout_s, port_out, result_out),
                              daemon=True)
     server.start()
     if not port_in.poll(60):

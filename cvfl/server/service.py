@@ -51,6 +51,10 @@ from cvfl.v1 import cvfl_pb2 as pb
 
 log = logging.getLogger("cvfl.server")
 
+INLINE_MODEL_BYTES = 64 << 10
+"""Model versions of at most this many bytes in all travel inside EVALUATE: a vehicle's Step 1 is then one
+message in and one call out, not a FetchModel call more per version (decisions #110)."""
+
 
 @dataclass
 class VehicleLink:
@@ -321,11 +325,18 @@ class RemoteFleet:
             self.feedbacks = {}
             targets = self._connected()
             self._awaiting = set(targets)
-            send_all([(self.links[k], pb.Instruction(kind=pb.Instruction.EVALUATE, round=round_index,
-                                                     num_versions=len(versions))) for k in targets])
+            evaluate = pb.Instruction(kind=pb.Instruction.EVALUATE, round=round_index, num_versions=len(versions),
+                                      models=self._inline_models())  # one message, the same for every vehicle
+            send_all([(self.links[k], evaluate) for k in targets])
             self._cond.wait_for(lambda: not self._awaiting, timeout=self.grace_s)
             self.phase, self._awaiting = "idle", set()
             return [self.feedbacks[k] for k in sorted(self.feedbacks)]
+
+    def _inline_models(self) -> list[pb.TensorChunk]:
+        """Return the versions as EVALUATE carries them: whole, when all of them fit in INLINE_MODEL_BYTES."""
+        if sum(v.nbytes for v in self.versions) > INLINE_MODEL_BYTES:
+            return []  # each vehicle fetches them (FetchModel), at the pace of its own link
+        return [chunk for v in self.versions for chunk in tensor_chunks(v)]
 
     def _set_versions(self, versions: Sequence[np.ndarray]) -> None:
         new = [np.asarray(v, dtype=np.float32) for v in versions]

@@ -90,7 +90,7 @@ class Plan(_message.Message):
     def __init__(self, role: _Optional[str] = ..., model_version: _Optional[int] = ..., head_id: _Optional[int] = ..., head_address: _Optional[str] = ..., members: _Optional[_Iterable[_Union[MemberSlot, _Mapping]]] = ..., resource_blocks: _Optional[_Iterable[int]] = ..., ready_s: _Optional[float] = ..., arrival_s: _Optional[float] = ..., deadline_s: _Optional[float] = ..., collect_deadline_s: _Optional[float] = ..., member_wait_s: _Optional[float] = ..., weight: _Optional[int] = ...) -> None: ...
 
 class Instruction(_message.Message):
-    __slots__ = ("kind", "round", "protocol_version", "num_versions", "plan")
+    __slots__ = ("kind", "round", "protocol_version", "num_versions", "plan", "models")
     class Kind(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
         __slots__ = ()
         KIND_UNSPECIFIED: _ClassVar[Instruction.Kind]
@@ -106,12 +106,14 @@ class Instruction(_message.Message):
     PROTOCOL_VERSION_FIELD_NUMBER: _ClassVar[int]
     NUM_VERSIONS_FIELD_NUMBER: _ClassVar[int]
     PLAN_FIELD_NUMBER: _ClassVar[int]
+    MODELS_FIELD_NUMBER: _ClassVar[int]
     kind: Instruction.Kind
     round: int
     protocol_version: int
     num_versions: int
     plan: Plan
-    def __init__(self, kind: _Optional[_Union[Instruction.Kind, str]] = ..., round: _Optional[int] = ..., protocol_version: _Optional[int] = ..., num_versions: _Optional[int] = ..., plan: _Optional[_Union[Plan, _Mapping]] = ...) -> None: ...
+    models: _containers.RepeatedCompositeFieldContainer[TensorChunk]
+    def __init__(self, kind: _Optional[_Union[Instruction.Kind, str]] = ..., round: _Optional[int] = ..., protocol_version: _Optional[int] = ..., num_versions: _Optional[int] = ..., plan: _Optional[_Union[Plan, _Mapping]] = ..., models: _Optional[_Iterable[_Union[TensorChunk, _Mapping]]] = ...) -> None: ...
 
 class FetchModelRequest(_message.Message):
     __slots__ = ("protocol_version", "round", "model_version")

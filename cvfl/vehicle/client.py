@@ -20,6 +20,7 @@ from cvfl.common.aggregation import reweighted
 from cvfl.common.aio import AsyncServer
 from cvfl.common.attacks import attack_of
 from cvfl.common.config import Config, loads_config
+from cvfl.common.codec import CodecError
 from cvfl.common.errors import CvflError
 from cvfl.common.memory import memory_line
 from cvfl.common.guard import Gate
@@ -155,6 +156,14 @@ class VehicleProcess:
                 pause_s = min(2 * pause_s, 5.0)
 
 
+def _model(chunks, num_parameters: int) -> np.ndarray:
+    """Return the model the server's chunks carry; CvflError if it is not one of this run's."""
+    try:
+        return read_tensor(chunks, num_parameters)
+    except CodecError as exc:
+        raise CvflError(f"the server sent a model this vehicle cannot use: {exc}") from None
+
+
 class VehicleSession:
     """A joined vehicle: its agent, its head service and the instructions it follows."""
 
@@ -208,13 +217,22 @@ class VehicleSession:
         vehicles here, use the same), retrying transient refusals within the round's grace."""
         return self.shared.models.get(round_index, version, lambda: self._fetch_now(round_index, version))
 
+    def _sources(self, instruction: pb.Instruction) -> list[Callable[[], np.ndarray]]:
+        """Return, per version, how to get it: from the EVALUATE itself when it carries the versions, else FetchModel."""
+        inline = list(instruction.models)
+        if inline and len(inline) != instruction.num_versions:
+            raise CvflError(f"the server's EVALUATE carries {len(inline)} models for {instruction.num_versions} versions")
+        if inline:
+            return [lambda chunk=chunk: _model([chunk], self.num_parameters) for chunk in inline]
+        return [lambda v=v: self._fetch_now(instruction.round, v) for v in range(instruction.num_versions)]
+
     def _fetch_now(self, round_index: int, version: int) -> np.ndarray:
         request = pb.FetchModelRequest(protocol_version=PROTOCOL_VERSION, round=round_index, model_version=version)
         deadline = time.monotonic() + self.grace_s
         while True:
             try:
                 chunks = self.mec.FetchModel(request, timeout=max(deadline - time.monotonic(), 0.1))
-                return read_tensor(chunks, self.num_parameters)
+                return _model(chunks, self.num_parameters)
             except grpc.RpcError as exc:
                 if exc.code() not in TRANSIENT or time.monotonic() + 0.5 >= deadline:
                     raise
@@ -222,7 +240,7 @@ class VehicleSession:
                 time.sleep(0.5)
 
     def _evaluate(self, instruction: pb.Instruction) -> None:
-        versions = [self._fetch(instruction.round, v) for v in range(instruction.num_versions)]
+        versions = [self.shared.models.get(instruction.round, v, fetch) for v, fetch in enumerate(self._sources(instruction))]
         self.head.begin(instruction.round, None)
         with self.shared.compute:
             preferences = self.agent.evaluate(self.model, versions)
