@@ -47,7 +47,8 @@ def launch(
     """Run ``config`` as real processes on loopback; return the summary the server wrote.
 
     ``mode`` is the server's for ``out_dir``: ``"new"``, ``"resume"`` or ``"force"``. ``per_process`` vehicles
-    share one ``cvfl-vehicle`` process (``--vehicle-ids``); its log is ``vehicles-FIRST-LAST.log``.
+    share one ``cvfl-vehicle`` process (``--vehicle-ids FIRST-LAST/STEP``: every STEP-th id, so that no process
+    holds a block of neighbouring ids); its log is ``vehicles-FIRST-LAST-step-STEP.log``.
     """
     if per_process < 1:
         raise CvflError(f"per_process must be ≥ 1, got {per_process}")
@@ -88,9 +89,10 @@ def launch(
                 handles[0].flush()
                 reason = (logs / "server.log").read_text().strip().splitlines()[-1:] or ["no output"]
                 raise CvflError(f"cvfl-server exited before listening ({reason[0]}); see {logs / 'server.log'}")
-            for first, last in vehicle_groups(config.run.vehicles, per_process):
+            for first, last, step in vehicle_groups(config.run.vehicles, per_process):
+                span = f"{first}-{last}" + (f"/{step}" if step > 1 else "")
                 ids, log_name = ((["--vehicle-id", str(first)], f"vehicle-{first}.log") if per_process == 1 else
-                                 (["--vehicle-ids", f"{first}-{last}"], f"vehicles-{first}-{last}.log"))
+                                 (["--vehicle-ids", span], f"vehicles-{span.replace('/', '-step-')}.log"))
                 children.append(subprocess.Popen(
                     [*program_command("cvfl.vehicle.cli"), "--server", address, *ids,
                      "--v2v-listen", "127.0.0.1:0", "--log-level", "INFO", *server_tls, *allowed,
@@ -129,9 +131,14 @@ def per_process_count(text: str, vehicles: int) -> int:
     return int(text)
 
 
-def vehicle_groups(vehicles: int, per_process: int) -> list[tuple[int, int]]:
-    """Return the (first, last) ids of each vehicle process: ``per_process`` consecutive ids each, the last one fewer."""
-    return [(first, min(first + per_process, vehicles) - 1) for first in range(0, vehicles, per_process)]
+def vehicle_groups(vehicles: int, per_process: int) -> list[tuple[int, int, int]]:
+    """Return the (first, last, step) ids of each vehicle process: at most ``per_process`` each, dealt out in turn.
+
+    Process g of G holds ids g, g + G, g + 2G, …: the scheduler's choices follow the ids (placement, data
+    sizes), and consecutive blocks would leave one process with most of a round's training (decisions #111).
+    """
+    processes = -(-vehicles // per_process)
+    return [(g, g + processes * ((vehicles - 1 - g) // processes), processes) for g in range(processes)]
 
 
 def run_pki(directory: Path, vehicles: int, reuse: bool, server_names: tuple[str, ...] = ()) -> Path:

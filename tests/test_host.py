@@ -15,22 +15,29 @@ from cvfl.vehicle.host import parse_vehicle_ids
 from tests.conftest import CvflServer, assert_same_metrics, blobs_config, one_line_error, revoke_mid_run, run_cli
 
 
-@pytest.mark.parametrize("text, ids", [("0-3,7", (0, 1, 2, 3, 7)), ("5", (5,)), ("2-2, 9-10", (2, 9, 10))])
+@pytest.mark.parametrize("text, ids", [("0-3,7", (0, 1, 2, 3, 7)), ("5", (5,)), ("2-2, 9-10", (2, 9, 10)),
+                                      ("1-9/4", (1, 5, 9)), ("0-10/4,3", (0, 4, 8, 3)), ("2-2/5", (2,))])
 def test_vehicle_ids_are_ids_and_inclusive_ranges(text, ids):
     assert parse_vehicle_ids(text) == ids
 
 
-@pytest.mark.parametrize("text, says", [("3-1", "backwards"), ("a", "neither"), ("1,0-2", "twice"), ("", "neither"),
-                                        ("-4", "neither"), ("1-", "neither")])
+@pytest.mark.parametrize("text, says", [("3-1", "backwards"), ("a", "none of them"), ("1,0-2", "twice"),
+                                        ("", "none of them"), ("-4", "none of them"), ("1-", "none of them"),
+                                        ("0-4/0", "step of at least 1"), ("3/2", "none of them"), ("0-4/x", "none of them"),
+                                        ("0-4/2,2", "twice")])
 def test_bad_vehicle_ids_are_refused_naming_the_fault(text, says):
     with pytest.raises(CvflError, match=says):
         parse_vehicle_ids(text)
 
 
-def test_vehicles_are_grouped_consecutively_and_auto_spreads_them_over_the_cores():
-    assert vehicle_groups(10, 4) == [(0, 3), (4, 7), (8, 9)]
-    assert vehicle_groups(3, 1) == [(0, 0), (1, 1), (2, 2)]
-    assert vehicle_groups(3, 10) == [(0, 2)]
+def test_vehicles_are_dealt_out_to_processes_in_turn_and_auto_spreads_them_over_the_cores():
+    assert vehicle_groups(10, 4) == [(0, 9, 3), (1, 7, 3), (2, 8, 3)]  # 0 3 6 9 | 1 4 7 | 2 5 8
+    assert vehicle_groups(3, 1) == [(0, 0, 3), (1, 1, 3), (2, 2, 3)]
+    assert vehicle_groups(3, 10) == [(0, 2, 1)]
+    for vehicles, per_process in ((10, 4), (1000, 100), (7, 3), (30, 15)):
+        dealt = [parse_vehicle_ids(f"{first}-{last}/{step}") for first, last, step in vehicle_groups(vehicles, per_process)]
+        assert sorted(k for ids in dealt for k in ids) == list(range(vehicles))  # each vehicle once
+        assert max(map(len, dealt)) <= per_process and max(map(len, dealt)) - min(map(len, dealt)) <= 1
     cores = os.cpu_count() or 1
     assert len(vehicle_groups(30, per_process_count("auto", 30))) == min(cores, 30)
     assert per_process_count("auto", 5000) == 100  # never hundreds of threads in one process
@@ -63,7 +70,7 @@ def test_vehicles_hosted_four_to_a_process_run_the_simulated_rounds(tmp_path):
     assert sum(m["n_lost"] for m in simulated) > 0
     assert_same_metrics(networked, simulated)
     logs = sorted(p.name for p in (tmp_path / "logs").glob("vehicle*.log"))
-    assert logs == ["vehicles-0-3.log", "vehicles-4-7.log", "vehicles-8-9.log"]
+    assert logs == ["vehicles-0-9-step-3.log", "vehicles-1-7-step-3.log", "vehicles-2-8-step-3.log"]
     server_log = (tmp_path / "logs" / "server.log").read_text()
     # ten ordinary vehicles to the server, each with a V2V port of its own
     ports = {int(k): port for k, port in re.findall(r"vehicle (\d+) joined \(V2V at [\d.]+:(\d+)\)", server_log)}

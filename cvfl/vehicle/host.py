@@ -28,16 +28,20 @@ log = logging.getLogger("cvfl.vehicle")
 
 
 def parse_vehicle_ids(text: str) -> tuple[int, ...]:
-    """Return the ids of ``text``: comma-separated ids and inclusive ranges, e.g. ``"0-99"`` or ``"0,3,5-7"``."""
+    """Return the ids of ``text``: comma-separated ids and inclusive ranges, a range with an optional step,
+    e.g. ``"0-99"``, ``"0,3,5-7"`` or ``"1-29/2"`` (1, 3, …, 29)."""
     ids: list[int] = []
     for part in (p.strip() for p in text.split(",")):
-        low, dash, high = part.partition("-")
-        if not low.isdigit() or (dash and not high.isdigit()):
-            raise CvflError(f"--vehicle-ids takes ids and ranges like 0-99 or 0,3,5-7; {part!r} is neither")
-        first, last = int(low), int(high) if dash else int(low)
+        span, slash, step_text = part.partition("/")
+        low, dash, high = span.partition("-")
+        if not low.isdigit() or (dash and not high.isdigit()) or (slash and not (dash and step_text.isdigit())):
+            raise CvflError(f"--vehicle-ids takes ids and ranges like 0-99, 0,3,5-7 or 1-29/2; {part!r} is none of them")
+        first, last, step = int(low), int(high) if dash else int(low), int(step_text) if slash else 1
         if last < first:
             raise CvflError(f"--vehicle-ids range {part!r} runs backwards")
-        ids.extend(range(first, last + 1))
+        if step < 1:
+            raise CvflError(f"--vehicle-ids range {part!r} needs a step of at least 1")
+        ids.extend(range(first, last + 1, step))
     if len(set(ids)) != len(ids):
         raise CvflError(f"--vehicle-ids {text!r} names a vehicle twice")
     return tuple(ids)
