@@ -386,7 +386,7 @@ def bench_streams(
 @bench_app.command("launch")
 def bench_launch(
     vehicles: int = typer.Option(30, help="Vehicle processes."),
-    rounds: int = typer.Option(6, help="Rounds of each run."),
+    rounds: int = typer.Option(16, help="Rounds of each run (round 1 is left out of the means: warm-up)."),
     seed: int = typer.Option(0),
     per_process: str = typer.Option("auto", help="Vehicles per cvfl-vehicle process, as `cvfl launch --per-process`."),
     baseline_per_process: Optional[int] = typer.Option(
