@@ -5,8 +5,8 @@ defence label) is run with ``cvfl simulate`` while both tiers are timed: every
 cluster-head's aggregate (:func:`~cvfl.server.algorithms.tiers.head_aggregate`) and
 the MEC's (:func:`~cvfl.server.algorithms.tiers.mec_apply`), wherever the built-in
 algorithms call them, and the MEC's training on its root set
-(:class:`~cvfl.server.reference.ReferenceTrainer`) when its rule has one. The share is their total time over the run's total round wall
-time. Plain FedAvg, measured in the same process, is the baseline.
+(:class:`~cvfl.server.reference.ReferenceTrainer`) when its rule has one. The share
+is their total time over the run's total round wall time. Plain FedAvg, measured in the same process, is the baseline.
 """
 
 from __future__ import annotations

@@ -112,9 +112,7 @@ def robust_aggregate(
         raise ValueError(f"keep names inputs {sorted(set(keep) - set(range(n)))} of {n}")
     if anchor is not None and rule != "anchored":
         raise ValueError(f"only the anchored rule takes a trusted anchor, not {rule!r}")
-    if anchor is not None:
-        return _anchored(updates, deltas, np.linalg.norm(deltas, axis=1), params, keep, _trusted(anchor, deltas))
-    if n == 1:
+    if n == 1 and anchor is None:
         return RobustResult(updates[0], (0,), np.zeros(1))
     everyone = tuple(range(n))
     total = sum(u.num_samples for u in updates)
@@ -132,7 +130,7 @@ def robust_aggregate(
         return RobustResult(_update(center, total, updates), everyone, scores)
     norms = np.linalg.norm(deltas, axis=1)
     if rule == "anchored":
-        return _anchored(updates, deltas, norms, params, keep)
+        return _anchored(updates, deltas, norms, params, keep, None if anchor is None else _trusted(anchor, deltas))
     if rule == "norm-clip":
         median_norm = float(np.median(norms))
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -229,11 +227,8 @@ def _trusted(anchor: np.ndarray, deltas: np.ndarray) -> np.ndarray:
 def _anchored(updates: Sequence[Update], deltas: np.ndarray, norms: np.ndarray, params: RobustParams,
               keep: frozenset[int], trusted: np.ndarray | None = None) -> RobustResult:
     """Return the FedAvg of the inputs close enough in direction and norm to the anchor (see the module doc)."""
-    if trusted is not None:
-        anchor = trusted
-        anchor_norm = float(np.linalg.norm(anchor))
-    elif keep:
-        anchor = deltas[sorted(keep)].mean(axis=0)
+    if trusted is not None or keep:
+        anchor = trusted if trusted is not None else deltas[sorted(keep)].mean(axis=0)
         anchor_norm = float(np.linalg.norm(anchor))
     else:
         anchor = np.median(deltas, axis=0)

@@ -202,9 +202,7 @@ class RemoteFleet:
             if not 0 <= request.model_version < len(self.versions):
                 raise Rejected(grpc.StatusCode.NOT_FOUND,
                                f"model version {request.model_version} does not exist (round {self.round} has {len(self.versions)})")
-            chunks = self._chunks.get(request.model_version)
-            if chunks is None:  # serialized once per round and version, however many vehicles fetch it
-                chunks = self._chunks[request.model_version] = list(tensor_chunks(self.versions[request.model_version]))
+            chunks = self._version_chunks(request.model_version)
         for chunk in chunks:
             yield chunk
 
@@ -336,7 +334,13 @@ class RemoteFleet:
         """Return the versions as EVALUATE carries them: whole, when all of them fit in INLINE_MODEL_BYTES."""
         if sum(v.nbytes for v in self.versions) > INLINE_MODEL_BYTES:
             return []  # each vehicle fetches them (FetchModel), at the pace of its own link
-        return [chunk for v in self.versions for chunk in tensor_chunks(v)]
+        return [chunk for version in range(len(self.versions)) for chunk in self._version_chunks(version)]
+
+    def _version_chunks(self, version: int) -> list[pb.TensorChunk]:
+        """Under the lock: model ``version`` as chunks, serialized once per round and version however often sent."""
+        if version not in self._chunks:
+            self._chunks[version] = list(tensor_chunks(self.versions[version]))
+        return self._chunks[version]
 
     def _set_versions(self, versions: Sequence[np.ndarray]) -> None:
         new = [np.asarray(v, dtype=np.float32) for v in versions]

@@ -39,8 +39,8 @@ def head_aggregate(config: Config, updates: Sequence[Update]) -> ClusterAggregat
     return ClusterAggregate(outcome.update, tuple(i for i in range(1, len(updates)) if i not in kept))
 
 
-def mec_apply(config: Config, versions: Sequence[np.ndarray], received: Sequence[Received],
-              round_index: int = 0, reference: Mapping[int, np.ndarray] | None = None) -> tuple[tuple[np.ndarray, ...], tuple[int, ...]]:
+def mec_apply(config: Config, versions: Sequence[np.ndarray], received: Sequence[Received], round_index: int = 0,
+              reference: Mapping[int, np.ndarray] | None = None) -> tuple[tuple[np.ndarray, ...], tuple[int, ...]]:
     """Return every model version moved by the MEC's rule over its own received updates (second tier), and
     the senders whose updates the rule left out (sorted). FLAME's noise is drawn from the round's stream;
     ``reference`` holds the MEC's own update per version, the trusted anchor of ``anchored`` (when given)."""
