@@ -113,7 +113,7 @@ def launch(
                                                              "for the run in OUT/tls)."),
     per_process: str = typer.Option(
         "auto", help="Vehicles per cvfl-vehicle process (--vehicle-ids): a number, or 'auto' = vehicles / CPU cores, "
-                     "at most 100."),
+                     "at most 500."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Run the same process as `cvfl simulate` as real processes: one cvfl-server and N cvfl-vehicle on loopback."""

@@ -117,8 +117,9 @@ def launch(
                 handle.close()
 
 
-AUTO_MAX_PER_PROCESS = 100
-"""``auto`` puts at most this many vehicles in one process: 500 threads to a process thrash (docs/scaling.md)."""
+AUTO_MAX_PER_PROCESS = 500
+"""``auto`` puts at most this many vehicles in one process: one event loop carries their calls, and it saturates
+at about 1,000 of them (docs/scaling.md)."""
 
 
 def per_process_count(text: str, vehicles: int) -> int:

@@ -40,7 +40,7 @@ def test_vehicles_are_dealt_out_to_processes_in_turn_and_auto_spreads_them_over_
         assert max(map(len, dealt)) <= per_process and max(map(len, dealt)) - min(map(len, dealt)) <= 1
     cores = os.cpu_count() or 1
     assert len(vehicle_groups(30, per_process_count("auto", 30))) == min(cores, 30)
-    assert per_process_count("auto", 5000) == 100  # never hundreds of threads in one process
+    assert per_process_count("auto", 50000) == 500  # never more than one event loop carries well
     assert per_process_count("7", 30) == 7
     for bad in ("0", "-1", "x"):
         with pytest.raises(CvflError, match="--per-process"):
@@ -101,36 +101,39 @@ def test_a_host_missing_one_certificate_starts_none_of_its_vehicles(tmp_path):
 
 
 def test_a_hosts_vehicles_download_each_model_once_and_a_failed_download_is_not_kept():
-    import threading
+    import asyncio
 
     import numpy as np
 
     from cvfl.vehicle.host import ModelCache
 
-    cache, calls, started = ModelCache(), [], threading.Event()
+    cache, calls = ModelCache(), []
 
-    def slow_fetch():
+    async def slow_fetch():
         calls.append(1)
-        started.set()
-        threading.Event().wait(0.2)  # the others arrive while the first downloads
+        await asyncio.sleep(0.2)  # the others arrive while the first downloads
         return np.arange(4, dtype=np.float32)
 
-    got = []
-    threads = [threading.Thread(target=lambda: got.append(cache.get(3, 0, slow_fetch))) for _ in range(5)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    assert len(calls) == 1 and len(got) == 5 and all(g is got[0] for g in got)
-    with pytest.raises(ValueError):
-        got[0][0] = 9.0  # shared between vehicles: read-only
-    # a download that fails is not remembered: the next vehicle fetches for itself
-    with pytest.raises(RuntimeError):
-        cache.get(3, 1, lambda: (_ for _ in ()).throw(RuntimeError("refused")))
-    assert cache.get(3, 1, lambda: np.zeros(4, np.float32)).sum() == 0
-    # two rounds on, round 3's models are dropped and fetched again if asked
-    cache.get(5, 0, lambda: np.ones(4, np.float32))
-    assert cache.get(3, 0, lambda: np.full(4, 7, np.float32))[0] == 7
+    async def refused():
+        raise RuntimeError("refused")
+
+    async def value(fill):
+        return np.full(4, fill, np.float32)
+
+    async def scenario():
+        got = await asyncio.gather(*(cache.get(3, 0, slow_fetch) for _ in range(5)))
+        assert len(calls) == 1 and len(got) == 5 and all(g is got[0] for g in got)
+        with pytest.raises(ValueError):
+            got[0][0] = 9.0  # shared between vehicles: read-only
+        # a download that fails is not remembered: the next vehicle fetches for itself
+        with pytest.raises(RuntimeError):
+            await cache.get(3, 1, refused)
+        assert (await cache.get(3, 1, lambda: value(0))).sum() == 0
+        # two rounds on, round 3's models are dropped and fetched again if asked
+        await cache.get(5, 0, lambda: value(1))
+        assert (await cache.get(3, 0, lambda: value(7)))[0] == 7
+
+    asyncio.run(scenario())
 
 
 @pytest.mark.slow
@@ -145,3 +148,19 @@ def test_a_host_given_another_vehicles_certificate_under_a_name_starts_none(tmp_
         assert host.wait(timeout=60) == 2
         assert "names vehicle 1, not 2" in (tmp_path / "host.log").read_text().strip().splitlines()[-1]
         assert "joined" not in server.log.read_text()
+
+
+def test_a_host_raises_its_open_file_limit_or_says_in_one_line_why_it_cannot(monkeypatch):
+    from cvfl.common import limits
+    from cvfl.common.errors import CvflError
+
+    calls = []
+    monkeypatch.setattr(limits.resource, "setrlimit", lambda kind, value: calls.append(value))
+    monkeypatch.setattr(limits.resource, "getrlimit", lambda kind: (1024, 4096))
+    limits.ensure_open_files(1000, "250 vehicles")
+    assert calls == []  # enough already: the limit is left alone
+    limits.ensure_open_files(2064, "500 vehicles")
+    assert calls == [(2064, 4096)]
+    with pytest.raises(CvflError, match="500 vehicles need about 8000 open files, but this process may open at most 4096"):
+        limits.ensure_open_files(8000, "500 vehicles")
+    assert calls == [(2064, 4096)]

@@ -9,6 +9,7 @@ import grpc
 import numpy as np
 import pytest
 
+from cvfl.common import aio
 from cvfl.common.aggregation import Update, apply_updates, fedavg
 from cvfl.common.wire import PROTOCOL_VERSION, update_chunks
 from cvfl.rounds.messages import RoundPlan, VehiclePlan
@@ -226,7 +227,7 @@ def test_a_bad_submission_to_a_head_is_refused_and_changes_nothing(head, case):
     _submit(stub, _header(1, round_index=5), _delta(1))  # the member's good update still goes through
     _expect(lambda: _submit(stub, _header(2, round_index=5, train_loss=0.25), _delta(2)), C.DEADLINE_EXCEEDED,
             "deadline missed")
-    accepted, losses = service.collect(timeout_s=1.0)  # both members resolved: returns at once
+    accepted, losses = aio.run(service.collect(timeout_s=1.0))  # both members resolved: returns at once
     assert sorted(accepted) == [1]
     np.testing.assert_array_equal(accepted[1].delta, _delta(1))
     assert losses == {1: 0.5, 2: 0.25}  # the late member trained too: the head reports its loss
@@ -245,7 +246,7 @@ def test_a_duplicate_or_late_submission_to_a_head_is_refused(head):
     service.begin(5, HEAD_PLAN)
     _submit(stub, _header(1, round_index=5), _delta(1))
     _expect(lambda: _submit(stub, _header(1, round_index=5), _delta(3)), C.ALREADY_EXISTS, "already submitted")
-    accepted, _ = service.collect(timeout_s=0.5)  # member 2 never comes: the wait ends
+    accepted, _ = aio.run(service.collect(timeout_s=0.5))  # member 2 never comes: the wait ends
     np.testing.assert_array_equal(accepted[1].delta, _delta(1))  # the first one stands
     _expect(lambda: _submit(stub, _header(2, round_index=5), _delta(2)), C.FAILED_PRECONDITION, "has closed its cluster")
 
@@ -260,7 +261,7 @@ def test_head_waits_for_a_member_that_is_still_coming(head):
     sender = threading.Thread(target=lambda: stub.Submit(update_chunks(_header(1, round_index=6), _delta(1)), timeout=5))
     sender.start()
     service.begin(6, plan)
-    accepted, _ = service.collect(timeout_s=5.0)
+    accepted, _ = aio.run(service.collect(timeout_s=5.0))
     sender.join()
     assert list(accepted) == [1]
     assert fedavg([accepted[1]]).num_samples == 200
@@ -277,7 +278,7 @@ def test_a_member_quicker_than_its_heads_step_1_waits_for_the_heads_plan(head):
     sender.start()
     time.sleep(0.3)  # the member's update is there before the head has its plan
     service.begin(6, plan)
-    accepted, _ = service.collect(timeout_s=5.0)
+    accepted, _ = aio.run(service.collect(timeout_s=5.0))
     sender.join()
     assert list(accepted) == [1]
 
@@ -345,7 +346,7 @@ def test_a_vehicle_refuses_an_evaluate_whose_models_do_not_match_its_versions():
         VehicleSession._sources(session, evaluate)
     evaluate.num_versions = 1
     (source,) = VehicleSession._sources(session, evaluate)
-    np.testing.assert_array_equal(source(), _delta(1))
+    np.testing.assert_array_equal(aio.run(source()), _delta(1))
     evaluate.models[0].header.shape[:] = [P + 1]  # a tensor of another model
     with pytest.raises(CvflError, match="cannot use: tensor shape"):
-        VehicleSession._sources(session, evaluate)[0]()
+        aio.run(VehicleSession._sources(session, evaluate)[0]())

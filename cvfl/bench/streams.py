@@ -18,11 +18,11 @@ from __future__ import annotations
 
 import asyncio
 import multiprocessing
-import resource
 import time
 
 import numpy as np
 
+from cvfl.common.limits import ensure_open_files
 from cvfl.common.memory import memory_mib
 
 PARAMETERS = 1_000
@@ -32,18 +32,12 @@ CONNECTING_AT_ONCE = 256
 """Joins a generator has in flight at once (the rest queue behind them), as vehicles arriving over time would."""
 
 
-def _raise_open_files_limit(needed: int) -> None:
-    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
-    if soft < needed:
-        resource.setrlimit(resource.RLIMIT_NOFILE, (min(hard, max(needed, soft)), hard))
-
-
 def _server(vehicles: int, rounds: int, versions: int, parameters: int, timeout_s: float, port_out,
             result_out) -> None:
     """The server process: serve N sessions, run Step 1 ``rounds`` times, report times and memory."""
     from cvfl.server.service import RemoteFleet, serve
 
-    _raise_open_files_limit(2 * vehicles + 256)
+    ensure_open_files(2 * vehicles + 256, f"a server of {vehicles} sessions")
     fleet = RemoteFleet("", parameters, 10, vehicles, grace_s=timeout_s, max_message_bytes=4 << 20)
     server, port = serve(fleet, "127.0.0.1:0", 4 << 20)
     port_out.send(port)
@@ -95,7 +89,7 @@ async def _vehicle(address: str, vehicle_id: int, gate: asyncio.Semaphore, fetch
 
 def _generator(address: str, ids: list[int], timeout_s: float, fetch: bool) -> None:
     """A load-generator process: the vehicles ``ids``, each on its own connection, until SHUTDOWN or the timeout."""
-    _raise_open_files_limit(len(ids) + 256)
+    ensure_open_files(len(ids) + 256, f"{len(ids)} load-generator sessions")
 
     async def main() -> None:
         gate = asyncio.Semaphore(CONNECTING_AT_ONCE)

@@ -41,8 +41,16 @@ def event_loop() -> asyncio.AbstractEventLoop:
 
 
 def run(coroutine: Coroutine[Any, Any, Any], timeout_s: float | None = None) -> Any:
-    """Run ``coroutine`` on the service loop from another thread; return its result."""
-    return asyncio.run_coroutine_threadsafe(coroutine, event_loop()).result(timeout_s)
+    """Run ``coroutine`` on the service loop from another thread; return its result.
+
+    A caller interrupted (Ctrl-C) or timed out cancels the coroutine: its ``finally`` blocks run on the loop.
+    """
+    future = asyncio.run_coroutine_threadsafe(coroutine, event_loop())
+    try:
+        return future.result(timeout_s)
+    except BaseException:
+        future.cancel()
+        raise
 
 
 class Signal:

@@ -57,11 +57,23 @@ def open_channel(address: str, tls: Tls | None, options: list, host_name: str | 
     The channel has a connection of its own: the channels of one process to one address
     would otherwise share one, and the vehicles a process hosts are separate parties.
     """
-    options = [*options, ("grpc.use_local_subchannel_pool", 1)]
+    options = _channel_options(tls, options, host_name)
     if tls is None:
         return grpc.insecure_channel(address, options=options)
-    extra = [("grpc.ssl_target_name_override", host_name)] if host_name else []
-    return grpc.secure_channel(address, tls.channel_credentials(), options=[*options, *extra])
+    return grpc.secure_channel(address, tls.channel_credentials(), options=options)
+
+
+def open_aio_channel(address: str, tls: Tls | None, options: list, host_name: str | None = None) -> grpc.aio.Channel:
+    """Return a ``grpc.aio`` channel like :func:`open_channel`'s, on the running event loop."""
+    options = _channel_options(tls, options, host_name)
+    if tls is None:
+        return grpc.aio.insecure_channel(address, options=options)
+    return grpc.aio.secure_channel(address, tls.channel_credentials(), options=options)
+
+
+def _channel_options(tls: Tls | None, options: list, host_name: str | None) -> list:
+    extra = [("grpc.ssl_target_name_override", host_name)] if tls is not None and host_name else []
+    return [*options, ("grpc.use_local_subchannel_pool", 1), *extra]
 
 
 def bind(server: grpc.Server, listen: str, tls: Tls | None) -> int:

@@ -104,6 +104,8 @@ def _run_one(vehicle_id: str, tls_options: tuple, common: dict) -> None:
 
 
 def _run_host(vehicle_ids: str, tls_options: tuple, common: dict) -> None:
+    from cvfl.common import aio
+    from cvfl.common.limits import ensure_open_files
     from cvfl.common.memory import memory_line
     from cvfl.vehicle.client import VehicleProcess
     from cvfl.vehicle.host import SharedData, parse_vehicle_ids, run_all
@@ -122,10 +124,11 @@ def _run_host(vehicle_ids: str, tls_options: tuple, common: dict) -> None:
         if material is not None and material.vehicle_id != k:
             raise CvflError(f"vehicle-{k}.crt in {tls_dir} names vehicle {material.vehicle_id}, not {k}: "
                             f"its id is the one its certificate names")
+    ensure_open_files(4 * len(ids) + 64, f"{len(ids)} vehicles")  # each: its MEC session, V2V port and links
     shared = SharedData(expected=len(ids))
     processes = {k: VehicleProcess(vehicle_id=k, tls=tls[k], shared=shared, report_memory=False, **common) for k in ids}
     signal.signal(signal.SIGHUP, lambda *_: [p.reload_revocations() for p in processes.values()])
-    failures = run_all(ids, lambda k: processes[k].run())
+    failures = aio.run(run_all(ids, lambda k: processes[k].serve()))  # every vehicle a coroutine on one loop
     logging.getLogger("cvfl.vehicle").info(memory_line(f"vehicles {vehicle_ids}"))
     details = {k: f"{e.code().name} {e.details()}" if isinstance(e, grpc.RpcError) else str(e) for k, e in failures.items()}
     for k in sorted(details):

@@ -7,17 +7,19 @@ assignment the server and ``cvfl simulate`` derive). Only updates travel.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Awaitable, Callable, Sequence
+from typing import TypeVar
 
 import grpc
 import numpy as np
 import torch
 
 from cvfl.common.aggregation import reweighted
-from cvfl.common.aio import AsyncServer
+from cvfl.common import aio
 from cvfl.common.attacks import attack_of
 from cvfl.common.config import Config, loads_config
 from cvfl.common.codec import CodecError
@@ -25,7 +27,7 @@ from cvfl.common.errors import CvflError
 from cvfl.common.memory import memory_line
 from cvfl.common.guard import Gate
 from cvfl.common.pki import vehicle_host_name
-from cvfl.common.tls import Tls, open_channel
+from cvfl.common.tls import Tls, bind, open_aio_channel
 from cvfl.common.wire import PROTOCOL_VERSION, channel_options, check_reply, read_tensor, server_options, update_chunks
 from cvfl.rounds.algorithm import aggregate_cluster, load_algorithm
 from cvfl.v1 import cvfl_pb2 as pb
@@ -49,13 +51,18 @@ V2V_CALLS = 64
 
 MAX_BYTES = 4 * 1024 * 1024
 
+T = TypeVar("T")
+
 
 class VehicleProcess:
-    """One vehicle process: serve V2V, join the MEC, then follow its instructions as a :class:`VehicleSession`.
+    """One vehicle: serve V2V, join the MEC, then follow its instructions as a :class:`VehicleSession`.
 
-    With ``tls`` both tiers are mutual TLS and ``vehicle_id`` must be the id its
-    certificate names (−1: that id). ``allow_tasks`` / ``allow_algorithms`` are the
-    plug-ins this vehicle agrees to run when the server's configuration names them.
+    It runs as a coroutine on its process's event loop (:mod:`cvfl.common.aio`), with the
+    other vehicles a host process carries (:mod:`cvfl.vehicle.host`); its calls are
+    ``grpc.aio`` calls, so waiting for the server costs no thread. With ``tls`` both tiers
+    are mutual TLS and ``vehicle_id`` must be the id its certificate names (−1: that id).
+    ``allow_tasks`` / ``allow_algorithms`` are the plug-ins this vehicle agrees to run when
+    the server's configuration names them.
     """
 
     def __init__(self, server: str, vehicle_id: int, v2v_listen: str, v2v_advertise: str | None = None,
@@ -72,29 +79,33 @@ class VehicleProcess:
         self.tls = tls
         self.allowed = (tuple(allow_tasks), tuple(allow_algorithms))
         self.attack = attack  # (kind, scale) of --attack: malicious whatever the config says
-        self.shared = shared  # the data set, with the other vehicles of this process (cvfl.vehicle.host)
+        self.shared = shared or SharedData()  # the data set and the compute thread, with the other vehicles here
         self.report_memory = report_memory  # a host reports its memory once, not per vehicle
         self.head_gate: Gate | None = None
-        self._session: VehicleSession | None = None
 
     def run(self) -> None:
-        """Serve until the server says SHUTDOWN, or raise CvflError when it is gone for good."""
-        channel = open_channel(self.server_address, self.tls, channel_options(MAX_BYTES))
+        """Serve until the server says SHUTDOWN, or raise CvflError when it is gone for good (from any thread)."""
+        aio.run(self.serve())
+
+    async def serve(self) -> None:
+        """:meth:`run`, on the process's event loop."""
+        channel = open_aio_channel(self.server_address, self.tls, channel_options(MAX_BYTES))
         mec = rpc.MecStub(channel)
         # The V2V port is bound before joining (its address is announced at join) and serves once we know who we are.
-        v2v = AsyncServer(server_options(MAX_BYTES, V2V_CALLS), maximum_concurrent_rpcs=V2V_CALLS)
+        v2v = grpc.aio.server(options=server_options(MAX_BYTES, V2V_CALLS), maximum_concurrent_rpcs=V2V_CALLS)
+        session: VehicleSession | None = None
         try:
-            port = v2v.bind(self.v2v_listen, self.tls)
+            port = bind(v2v, self.v2v_listen, self.tls)
             host = self.v2v_listen.rsplit(":", 1)[0]
             address = self.v2v_advertise or f"{host}:0"
             if address.endswith(":0"):  # the port this vehicle bound (many vehicles of one host share its address)
                 address = f"{address[:-2]}:{port}"
             try:
-                grpc.channel_ready_future(channel).result(timeout=2.0)
-            except grpc.FutureTimeoutError:
+                await asyncio.wait_for(channel.channel_ready(), 2.0)
+            except TimeoutError:
                 log.warning("waiting for server %s (up to %.0f s)", self.server_address, self.join_timeout_s)
-            reply = self._join(mec, self.vehicle_id, address, self.join_timeout_s,
-                               f"did not let this vehicle join within {self.join_timeout_s:g} s")
+            reply = await self._join(mec, self.vehicle_id, address, self.join_timeout_s,
+                                     f"did not let this vehicle join within {self.join_timeout_s:g} s")
             vehicle_id = reply.vehicle_id  # the server assigns it when we asked with −1 (with TLS: our certificate's)
             # Where the data set lies is this host's business, not the server's: its own --data-dir or the default lookup.
             config = loads_config(reply.config_toml, [f"run.data_dir={json.dumps(self.data_dir or '')}"])
@@ -104,26 +115,26 @@ class VehicleProcess:
                                   revoked=self.tls.revoked() if self.tls else frozenset())
             head = HeadService(vehicle_id, num_parameters, MAX_BYTES, plan_wait_s=config.network.grace_s / 2,
                                gate=self.head_gate)
-            v2v.add_handlers(head.handlers())
-            v2v.start()
-            session = VehicleSession(vehicle_id, config, mec, head, num_parameters, self.tls, self.attack,
-                                     self.shared, reply.config_toml)
+            v2v.add_generic_rpc_handlers(tuple(head.handlers()))
+            await v2v.start()
+            # loading the data set and building the model take seconds: on the compute thread, not the loop
+            session = await asyncio.get_running_loop().run_in_executor(self.shared.compute, lambda: VehicleSession(
+                vehicle_id, config, mec, head, num_parameters, self.tls, self.attack, self.shared, reply.config_toml))
             log.info("vehicle %d joined, V2V at %s, %d samples", vehicle_id, address, session.agent.num_samples)
-            self._session = session
-            while not session.follow():
+            while not await session.follow():
                 log.warning("vehicle %d: lost the server %s; rejoining for up to %.0f s", vehicle_id,
                             self.server_address, config.network.reconnect_s)
-                again = self._join(mec, vehicle_id, address, config.network.reconnect_s,
-                                   f"did not come back within network.reconnect_s = {config.network.reconnect_s:g} s")
+                again = await self._join(mec, vehicle_id, address, config.network.reconnect_s,
+                                         f"did not come back within network.reconnect_s = {config.network.reconnect_s:g} s")
                 if again.config_toml != reply.config_toml:  # the run's identity: its whole resolved configuration
                     raise CvflError(f"server {self.server_address} now runs another run (its configuration differs); "
                                     f"start this vehicle again to join it")
                 log.warning("vehicle %d rejoined the run", vehicle_id)
         finally:
-            if self._session is not None:
-                self._session.close()
-            v2v.stop(grace=1.0)
-            channel.close()
+            if session is not None:
+                await session.close()
+            await v2v.stop(grace=1.0)
+            await channel.close()
             if self.report_memory:
                 log.info(memory_line(f"vehicle {self.vehicle_id}"))
 
@@ -135,7 +146,8 @@ class VehicleProcess:
             except CvflError as exc:
                 log.error("vehicle %d: revocation list not reloaded (the old one stays): %s", self.vehicle_id, exc)
 
-    def _join(self, mec: rpc.MecStub, vehicle_id: int, address: str, window_s: float, give_up: str) -> pb.JoinReply:
+    async def _join(self, mec: rpc.MecStub, vehicle_id: int, address: str, window_s: float,
+                    give_up: str) -> pb.JoinReply:
         """Join the run, retrying for ``window_s`` while the server is away, busy or still holds our old session;
         then raise CvflError: the server ``give_up``."""
         deadline, pause_s = time.monotonic() + window_s, 0.5
@@ -143,8 +155,9 @@ class VehicleProcess:
             remaining_s = deadline - time.monotonic()
             try:
                 # wait_for_ready waits for a connection; a call cut by a dying server fails anyway: retry it
-                reply = mec.Join(pb.JoinRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=vehicle_id,
-                                                v2v_address=address), wait_for_ready=True, timeout=max(remaining_s, 0.0))
+                reply = await mec.Join(pb.JoinRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=vehicle_id,
+                                                      v2v_address=address),
+                                       wait_for_ready=True, timeout=max(remaining_s, 0.0))
                 check_reply(reply.protocol_version, f"server {self.server_address}")
                 return reply
             except grpc.RpcError as exc:
@@ -152,7 +165,7 @@ class VehicleProcess:
                     raise
                 if time.monotonic() + pause_s >= deadline:
                     raise CvflError(f"server {self.server_address} {give_up} ({exc.code().name})") from None
-                time.sleep(pause_s)
+                await asyncio.sleep(pause_s)
                 pause_s = min(2 * pause_s, 5.0)
 
 
@@ -165,14 +178,17 @@ def _model(chunks, num_parameters: int) -> np.ndarray:
 
 
 class VehicleSession:
-    """A joined vehicle: its agent, its head service and the instructions it follows."""
+    """A joined vehicle: its agent, its head service and the instructions it follows (on the event loop).
+
+    Training and evaluation run on the process's compute thread (``shared.compute``), one vehicle at a time.
+    """
 
     def __init__(self, vehicle_id: int, config: Config, mec: rpc.MecStub, head: HeadService,
                  num_parameters: int, tls: Tls | None = None, attack: tuple[str | None, float | None] = (None, None),
                  shared: SharedData | None = None, config_key: str = "") -> None:
         self.vehicle_id = vehicle_id
         self.tls = tls
-        self._heads: dict[tuple[str, int], grpc.Channel] = {}  # (address, head id) → channel to its V2V service
+        self._heads: dict[tuple[str, int], grpc.aio.Channel] = {}  # (address, head id) → channel to its V2V service
         self.mec = mec
         self.head = head
         self.num_parameters = num_parameters
@@ -189,20 +205,20 @@ class VehicleSession:
         # torch loads its compiler stack when the first optimizer is built (~1 s): do it now, not in round 1
         torch.optim.SGD(self.model.parameters(), lr=0.1)
 
-    def follow(self) -> bool:
+    async def follow(self) -> bool:
         """Follow the server's instruction stream; return True at SHUTDOWN, False when the session was lost."""
         stream = self.mec.Subscribe(pb.SubscribeRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id))
         try:
-            for instruction in stream:
+            async for instruction in stream:
                 check_reply(instruction.protocol_version, "the server")
                 if instruction.kind == pb.Instruction.SHUTDOWN:
                     log.info("vehicle %d: shutdown", self.vehicle_id)
                     return True
                 try:
                     if instruction.kind == pb.Instruction.EVALUATE:
-                        self._evaluate(instruction)
+                        await self._evaluate(instruction)
                     elif instruction.kind == pb.Instruction.TRAIN:
-                        self._train(instruction)
+                        await self._train(instruction)
                 except grpc.RpcError as exc:  # this round's part failed; the stream says whether the server is gone
                     log.warning("vehicle %d: round %d skipped: %s %s", self.vehicle_id, instruction.round,
                                 exc.code().name, exc.details())
@@ -210,74 +226,83 @@ class VehicleSession:
             if exc.code() not in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.ALREADY_EXISTS,
                                   grpc.StatusCode.FAILED_PRECONDITION):
                 raise
+        finally:
+            stream.cancel()  # closing our end is the acknowledgement of SHUTDOWN the server waits for
         return False  # the stream ended without SHUTDOWN: the server went away or ended this session
 
-    def _fetch(self, round_index: int, version: int) -> np.ndarray:
+    async def _compute(self, work: Callable[[], T]) -> T:
+        """Return ``work()``, run on the process's compute thread when the vehicles before it are done."""
+        return await asyncio.get_running_loop().run_in_executor(self.shared.compute, work)
+
+    async def _fetch(self, round_index: int, version: int) -> np.ndarray:
         """Return model ``version`` of the round (fetched once per process: Step 1 and training, and the other
         vehicles here, use the same), retrying transient refusals within the round's grace."""
-        return self.shared.models.get(round_index, version, lambda: self._fetch_now(round_index, version))
+        return await self.shared.models.get(round_index, version, lambda: self._fetch_now(round_index, version))
 
-    def _sources(self, instruction: pb.Instruction) -> list[Callable[[], np.ndarray]]:
+    def _sources(self, instruction: pb.Instruction) -> list[Callable[[], Awaitable[np.ndarray]]]:
         """Return, per version, how to get it: from the EVALUATE itself when it carries the versions, else FetchModel."""
         inline = list(instruction.models)
         if inline and len(inline) != instruction.num_versions:
             raise CvflError(f"the server's EVALUATE carries {len(inline)} models for {instruction.num_versions} versions")
+
+        async def carried(chunk: pb.TensorChunk) -> np.ndarray:
+            return _model([chunk], self.num_parameters)
+
         if inline:
-            return [lambda chunk=chunk: _model([chunk], self.num_parameters) for chunk in inline]
+            return [lambda chunk=chunk: carried(chunk) for chunk in inline]
         return [lambda v=v: self._fetch_now(instruction.round, v) for v in range(instruction.num_versions)]
 
-    def _fetch_now(self, round_index: int, version: int) -> np.ndarray:
+    async def _fetch_now(self, round_index: int, version: int) -> np.ndarray:
         request = pb.FetchModelRequest(protocol_version=PROTOCOL_VERSION, round=round_index, model_version=version)
         deadline = time.monotonic() + self.grace_s
         while True:
             try:
-                chunks = self.mec.FetchModel(request, timeout=max(deadline - time.monotonic(), 0.1))
-                return _model(chunks, self.num_parameters)
+                call = self.mec.FetchModel(request, timeout=max(deadline - time.monotonic(), 0.1))
+                return _model([chunk async for chunk in call], self.num_parameters)
             except grpc.RpcError as exc:
                 if exc.code() not in TRANSIENT or time.monotonic() + 0.5 >= deadline:
                     raise
                 log.warning("vehicle %d: fetching model %d: %s; retrying", self.vehicle_id, version, exc.code().name)
-                time.sleep(0.5)
+                await asyncio.sleep(0.5)
 
-    def _evaluate(self, instruction: pb.Instruction) -> None:
-        versions = [self.shared.models.get(instruction.round, v, fetch) for v, fetch in enumerate(self._sources(instruction))]
+    async def _evaluate(self, instruction: pb.Instruction) -> None:
+        versions = [await self.shared.models.get(instruction.round, v, fetch)
+                    for v, fetch in enumerate(self._sources(instruction))]
         self.head.begin(instruction.round, None)
-        with self.shared.compute:
-            preferences = self.agent.evaluate(self.model, versions)
+        preferences = await self._compute(lambda: self.agent.evaluate(self.model, versions))
         feedback = pb.Feedback(
             protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id, round=instruction.round,
             num_samples=self.agent.num_samples, label_histogram=[int(c) for c in self.agent.label_histogram],
             batch_seconds=self.agent.batch_seconds, preferences=[float(p) for p in preferences],
         )
-        self._call(self.mec.ReportFeedback, lambda: feedback)
+        await self._call(self.mec.ReportFeedback, lambda: feedback)
 
-    def _wait_emulated(self, start: float, emulated_s: float) -> None:
+    async def _wait_emulated(self, start: float, emulated_s: float) -> None:
         """With network.time_scale > 0, sleep until the scaled emulated time ``emulated_s`` of the round."""
         if self.time_scale > 0 and np.isfinite(emulated_s):
-            time.sleep(max(0.0, start + self.time_scale * emulated_s - time.monotonic()))
+            await asyncio.sleep(max(0.0, start + self.time_scale * emulated_s - time.monotonic()))
 
-    def _train(self, instruction: pb.Instruction) -> None:
+    async def _train(self, instruction: pb.Instruction) -> None:
         start = time.monotonic()
         plan, round_index = instruction.plan, instruction.round
         self.head.begin(round_index, plan)  # before training: members may be quicker than us
-        params = self._fetch(round_index, plan.model_version)
-        with self.shared.compute:  # one vehicle of this process computes at a time: threads would only contend
-            update, loss = self.agent.train(self.model, params, plan.model_version, round_index)
+        params = await self._fetch(round_index, plan.model_version)
+        update, loss = await self._compute(lambda: self.agent.train(self.model, params, plan.model_version, round_index))
         header = pb.UpdateHeader(protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id, round=round_index,
                                  model_version=plan.model_version, num_samples=update.num_samples, train_loss=loss)
         if plan.role == "member":
-            self._wait_emulated(start, plan.arrival_s)
-            self._call(self._head_stub(plan.head_address, plan.head_id).Submit,
-                       lambda: update_chunks(header, update.delta), budget_s=plan.member_wait_s)
+            await self._wait_emulated(start, plan.arrival_s)
+            await self._call(self._head_stub(plan.head_address, plan.head_id).Submit,
+                             lambda: update_chunks(header, update.delta), budget_s=plan.member_wait_s)
             return
         if plan.role == "head":
             collect_wait_s = max(0.0, start + self.time_scale * plan.collect_deadline_s - time.monotonic())
-            accepted, losses = self.head.collect(collect_wait_s + plan.member_wait_s)
+            accepted, losses = await self.head.collect(collect_wait_s + plan.member_wait_s)
             accepted = self.agent.as_head(accepted, round_index)
             members = sorted(accepted)
             weight = {slot.vehicle_id: slot.weight for slot in plan.members}  # bounded claims, as the MEC planned
-            cluster = aggregate_cluster(self.algorithm, [reweighted(update, plan.weight)]
-                                        + [reweighted(accepted[m], weight[m]) for m in members])
+            cluster = await self._compute(lambda: aggregate_cluster(
+                self.algorithm, [reweighted(update, plan.weight)] + [reweighted(accepted[m], weight[m]) for m in members]))
             kept, left_out = cluster.split(members)
             # the header states the claims (the MEC checks them); the aggregate weighs the bounded ones
             header.num_samples = update.num_samples + sum(accepted[m].num_samples for m in kept)
@@ -288,8 +313,8 @@ class VehicleSession:
             header.rejected_members.extend(left_out)
         else:
             header.contributors.append(self.vehicle_id)
-        self._wait_emulated(start, plan.arrival_s)
-        self._call(self.mec.Upload, lambda: update_chunks(header, update.delta))
+        await self._wait_emulated(start, plan.arrival_s)
+        await self._call(self.mec.Upload, lambda: update_chunks(header, update.delta))
 
     def _head_stub(self, address: str, head_id: int) -> rpc.V2VStub:
         """Return a stub of head ``head_id``'s V2V service at ``address``; its channel is kept for later rounds.
@@ -298,17 +323,17 @@ class VehicleSession:
         """
         key = (address, head_id)
         if key not in self._heads:
-            self._heads[key] = open_channel(address, self.tls, channel_options(MAX_BYTES),
-                                            host_name=vehicle_host_name(head_id))
+            self._heads[key] = open_aio_channel(address, self.tls, channel_options(MAX_BYTES),
+                                                host_name=vehicle_host_name(head_id))
         return rpc.V2VStub(self._heads[key])
 
-    def close(self) -> None:
+    async def close(self) -> None:
         """Close the channels to heads."""
         for channel in self._heads.values():
-            channel.close()
+            await channel.close()
         self._heads.clear()
 
-    def _call(self, method, make_request: Callable, budget_s: float | None = None) -> None:
+    async def _call(self, method, make_request: Callable, budget_s: float | None = None) -> None:
         """Send ``make_request()``, and log (not raise) a refusal: a late update is the channel's verdict, not a crash.
 
         A receiver too busy to take the call (RESOURCE_EXHAUSTED) or out of reach for a moment (UNAVAILABLE: a
@@ -320,11 +345,11 @@ class VehicleSession:
         pause_s = 0.2
         while True:
             try:
-                reply = method(make_request(), timeout=max(deadline - time.monotonic(), 0.1), wait_for_ready=True)
+                reply = await method(make_request(), timeout=max(deadline - time.monotonic(), 0.1), wait_for_ready=True)
                 break
             except grpc.RpcError as exc:
                 if exc.code() in _BUSY_OR_AWAY and time.monotonic() + pause_s < deadline:
-                    time.sleep(pause_s)
+                    await asyncio.sleep(pause_s)
                     pause_s = min(2 * pause_s, 2.0)
                     continue
                 log.warning("vehicle %d: %s refused: %s %s", self.vehicle_id, getattr(method, "_method", "call"),

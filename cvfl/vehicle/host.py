@@ -4,18 +4,22 @@ Each vehicle keeps everything that makes it a vehicle on the wire: its own id (a
 certificate), its own MEC session and its own V2V endpoint. What the process
 shares is what costs memory and start-up time but says nothing about identity:
 the torch import, the data set and the partition every vehicle derives from the
-run's seed (:class:`SharedData`). They also take turns computing: the vehicles of one
-process train and evaluate one at a time. Threads computing together would only contend
-for the interpreter; a process computes on about one core either way. The global model of a round is downloaded once per process
-(:class:`ModelCache`), as a host's cache would. The server cannot tell a hosted vehicle from a
-vehicle process.
+run's seed (:class:`SharedData`). The vehicles are coroutines on the process's one event
+loop (:mod:`cvfl.common.aio`), which carries every vehicle's calls and serves every V2V
+endpoint: a vehicle costs no thread of its own. They take turns computing, on one compute
+thread beside the loop: vehicles computing together would only contend for the
+interpreter, and a process computes on about one core either way. The global model of a
+round is downloaded once per process (:class:`ModelCache`), as a host's cache would. The
+server cannot tell a hosted vehicle from a vehicle process.
 """
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Awaitable, Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -52,32 +56,27 @@ class ModelCache:
 
     The first vehicle to need (round, version) fetches it over its own session; the
     others wait for it and share the same read-only array. A failed fetch is not
-    cached: the next vehicle fetches for itself.
+    cached: the next vehicle fetches for itself. Used on the process's event loop only.
     """
 
     def __init__(self) -> None:
-        self._lock = threading.Lock()
         self._models: dict[tuple[int, int], np.ndarray] = {}
-        self._fetching: dict[tuple[int, int], threading.Lock] = {}
+        self._fetching: dict[tuple[int, int], asyncio.Lock] = {}
 
-    def get(self, round_index: int, version: int, fetch: Callable[[], np.ndarray]) -> np.ndarray:
-        """Return model ``version`` of ``round_index``, calling ``fetch()`` unless a vehicle here already did."""
+    async def get(self, round_index: int, version: int, fetch: Callable[[], Awaitable[np.ndarray]]) -> np.ndarray:
+        """Return model ``version`` of ``round_index``, awaiting ``fetch()`` unless a vehicle here already did."""
         key = (round_index, version)
-        with self._lock:
+        if key in self._models:
+            return self._models[key]
+        async with self._fetching.setdefault(key, asyncio.Lock()):  # one vehicle downloads; the others wait for it
             if key in self._models:
                 return self._models[key]
-            gate = self._fetching.setdefault(key, threading.Lock())
-        with gate:  # one vehicle downloads; the others of this round wait for it
-            with self._lock:
-                if key in self._models:
-                    return self._models[key]
-            params = fetch()
+            params = await fetch()
             params.flags.writeable = False  # shared: a vehicle that wrote into it would change its neighbours'
-            with self._lock:
-                # a slow vehicle may still train on the previous round's model: keep two rounds
-                self._models = {k: v for k, v in self._models.items() if k[0] >= round_index - 1}
-                self._fetching = {k: v for k, v in self._fetching.items() if k[0] >= round_index - 1}
-                self._models[key] = params
+            # a slow vehicle may still train on the previous round's model: keep two rounds
+            self._models = {k: v for k, v in self._models.items() if k[0] >= round_index - 1}
+            self._fetching = {k: v for k, v in self._fetching.items() if k[0] >= round_index - 1}
+            self._models[key] = params
             return params
 
 
@@ -92,7 +91,8 @@ class SharedData:
     def __init__(self, expected: int = 1) -> None:
         self.expected = expected
         self.models = ModelCache()
-        self.compute = threading.Lock()  # training and evaluation, one vehicle at a time
+        # training and evaluation, one vehicle at a time, beside the event loop that carries every vehicle's calls
+        self.compute = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cvfl-compute")
         self._lock = threading.Lock()
         self._key: str | None = None
         self._task = None
@@ -114,22 +114,10 @@ class SharedData:
             return self._task, made
 
 
-def run_all(vehicles: Sequence[int], run_one: Callable[[int], None]) -> dict[int, BaseException]:
-    """Run ``run_one(id)`` for every id in a thread of its own; return the failures by vehicle id.
+async def run_all(vehicles: Sequence[int], run_one: Callable[[int], Awaitable[None]]) -> dict[int, BaseException]:
+    """Run ``run_one(id)`` for every id at once on this event loop; return the failures by vehicle id.
 
     One vehicle failing (its server refused it, its certificate was revoked) stops only that vehicle.
     """
-    failures: dict[int, BaseException] = {}
-
-    def target(vehicle_id: int) -> None:
-        try:
-            run_one(vehicle_id)
-        except BaseException as exc:  # noqa: BLE001 — reported per vehicle below, never lost in a thread
-            failures[vehicle_id] = exc
-
-    threads = [threading.Thread(target=target, args=(k,), name=f"vehicle-{k}", daemon=True) for k in vehicles]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
-    return failures
+    results = await asyncio.gather(*(run_one(k) for k in vehicles), return_exceptions=True)
+    return {k: r for k, r in zip(vehicles, results) if isinstance(r, BaseException)}

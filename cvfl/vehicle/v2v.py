@@ -34,8 +34,9 @@ class HeadService:
         self.num_parameters = num_parameters
         self.max_bytes = max_message_bytes
         self.plan_wait_s = plan_wait_s
-        self._cond = threading.Condition()  # the session's thread begins and collects, the service loop submits
+        self._lock = threading.Lock()  # the session begins and collects, the service loop submits
         self._planned = Signal()  # wakes submissions waiting for this round's plan
+        self._resolved = Signal()  # wakes the collection when a member's update is resolved
         self.round = 0
         self.planned_round = 0  # the last round whose plan (Step 3) this vehicle has begun, head or not
         self.model_version = -1
@@ -51,7 +52,7 @@ class HeadService:
 
     def begin(self, round_index: int, plan: pb.Plan | None) -> None:
         """Start a round: as a head with ``plan``'s members, or (None: Step 1, before the plan) as no head."""
-        with self._cond:
+        with self._lock:
             self.round = round_index
             if plan is not None:
                 self.planned_round = round_index
@@ -60,15 +61,19 @@ class HeadService:
             self.slots = {m.vehicle_id: m for m in plan.members} if is_head else {}
             self.accepted, self.losses, self.resolved = {}, {}, set()
             self.open = is_head
-            self._cond.notify_all()
         self._planned.notify()
+        self._resolved.notify()
 
-    def collect(self, timeout_s: float) -> tuple[dict[int, Update], dict[int, float]]:
+    async def collect(self, timeout_s: float) -> tuple[dict[int, Update], dict[int, float]]:
         """Return the accepted members' updates and every arrived member's loss, once all are resolved or the wait ends."""
-        with self._cond:
-            self._cond.wait_for(lambda: self.resolved >= set(self.slots), timeout=timeout_s)
+        await self._resolved.wait_for(self._all_resolved, timeout_s)
+        with self._lock:
             self.open = False  # later submissions are refused: the aggregate is being made
             return dict(self.accepted), dict(self.losses)
+
+    def _all_resolved(self) -> bool:
+        with self._lock:
+            return self.resolved >= set(self.slots)
 
     async def _submit(self, raw_iterator, context, caller: Caller) -> pb.Ack:
         header, read_tensor = await read_update(raw_iterator, self.num_parameters, self.max_bytes)
@@ -79,14 +84,14 @@ class HeadService:
         # The member may be faster than this head's instruction stream: wait briefly for the round's plan
         # (the head may still be in Step 1 of that round, where it is no one's head yet).
         await self._planned.wait_for(lambda: self.planned_round >= header.round, self.plan_wait_s)
-        with self._cond:
+        with self._lock:
             slot = self._check(header)
         delta = await read_tensor()
-        with self._cond:
+        with self._lock:
             self._check(header)
             self.resolved.add(sender)
             self.losses[sender] = loss
-            self._cond.notify_all()
+            self._resolved.notify()
             if not on_time(slot.arrival_s, slot.deadline_s):
                 raise Rejected(grpc.StatusCode.DEADLINE_EXCEEDED,
                                f"deadline missed: vehicle {sender}'s update reaches head {self.vehicle_id} at emulated "
