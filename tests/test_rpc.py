@@ -350,3 +350,98 @@ def test_a_vehicle_refuses_an_evaluate_whose_models_do_not_match_its_versions():
     evaluate.models[0].header.shape[:] = [P + 1]  # a tensor of another model
     with pytest.raises(CvflError, match="cannot use: tensor shape"):
         aio.run(VehicleSession._sources(session, evaluate)[0]())
+
+
+class _Session:
+    """A vehicle's Session stream from a synchronous test: messages go out through a queue."""
+
+    def __init__(self, stub, timeout_s=20):
+        import queue
+
+        self._out = queue.Queue()
+        self.stream = stub.Session(iter(self._out.get, None), timeout=timeout_s)
+
+    def send(self, **body):
+        self._out.put(pb.SessionMessage(**body))
+
+    def close(self):
+        self._out.put(None)
+        self.stream.cancel()
+
+
+def _feedback(vehicle, round_index, preferences=(0.5,)):
+    return pb.Feedback(protocol_version=PROTOCOL_VERSION, vehicle_id=vehicle, round=round_index, num_samples=10,
+                       label_histogram=[1] * 10, batch_seconds=0.01, preferences=list(preferences))
+
+
+def _session_fleet(grpc_loopback, vehicles=2):
+    fleet = RemoteFleet("", P, 10, vehicles=vehicles, grace_s=5.0, max_message_bytes=LIMIT)
+    stub = rpc.MecStub(grpc_loopback.mec(fleet, LIMIT))
+    for k in range(vehicles):
+        stub.Join(pb.JoinRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=k, v2v_address=f"127.0.0.1:{9000 + k}"))
+    return fleet, stub
+
+
+def _subscribe(vehicle):
+    return pb.SubscribeRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=vehicle)
+
+
+def test_a_session_carries_step_1_feedback_and_a_late_or_repeated_one_is_dropped_not_fatal(grpc_loopback):
+    import threading
+
+    fleet, stub = _session_fleet(grpc_loopback, vehicles=1)
+    session = _Session(stub)
+    session.send(subscribe=_subscribe(0))
+    assert fleet.wait_for_vehicles(1, 10) == [0]
+    for round_index in (1, 2):
+        got = []
+        step_1 = threading.Thread(target=lambda: got.extend(fleet.feedback(round_index, [_delta(1)])))
+        step_1.start()
+        evaluate = next(session.stream)
+        assert (evaluate.kind, evaluate.round) == (pb.Instruction.EVALUATE, round_index)
+        session.send(feedback=_feedback(0, round_index))
+        step_1.join(10)
+        assert [(f.vehicle_id, f.preferences.tolist()) for f in got] == [(0, [0.5])]
+        session.send(feedback=_feedback(0, round_index))  # too late, and twice: dropped; the session goes on
+    assert fleet.wait_for_vehicles(1, 1) == [0]
+    session.close()
+
+
+@pytest.mark.parametrize("case", ["another vehicle's feedback", "an invalid feedback", "a second subscribe"])
+def test_a_session_carrying_what_is_not_its_own_valid_feedback_is_ended_and_nothing_is_kept(grpc_loopback, case):
+    import threading
+
+    fleet, stub = _session_fleet(grpc_loopback)
+    session = _Session(stub)
+    session.send(subscribe=_subscribe(0))
+    fleet.wait_for_vehicles(1, 10)
+    got = []
+    step_1 = threading.Thread(target=lambda: got.extend(fleet.feedback(1, [_delta(1)])))
+    step_1.start()
+    assert next(session.stream).kind == pb.Instruction.EVALUATE
+    code, text, body = {
+        "another vehicle's feedback": (C.PERMISSION_DENIED, "not authorized", {"feedback": _feedback(1, 1)}),
+        "an invalid feedback": (C.INVALID_ARGUMENT, "one accuracy in [0, 1]", {"feedback": _feedback(0, 1, [1.5])}),
+        "a second subscribe": (C.INVALID_ARGUMENT, "carries only feedback", {"subscribe": _subscribe(1)}),
+    }[case]
+    session.send(**body)
+    _expect(lambda: next(session.stream), code, text)
+    step_1.join(10)  # vehicle 0's session ended: Step 1 does not wait for it
+    assert got == [] and fleet.feedbacks == {}
+    assert fleet.wait_for_vehicles(1, 0.5) == []  # its id is free: it may join again
+    session.close()
+
+
+def test_a_session_must_open_with_its_subscribe_message_and_in_time(grpc_loopback, monkeypatch):
+    from cvfl.common import wire
+
+    fleet, stub = _session_fleet(grpc_loopback)
+    session = _Session(stub)
+    session.send(feedback=_feedback(0, 1))
+    _expect(lambda: next(session.stream), C.INVALID_ARGUMENT, "a session starts with its subscribe message")
+    session.close()
+    monkeypatch.setattr(wire, "FIRST_CHUNK_S", 0.3)
+    silent = _Session(stub)  # opens the stream and never says who it is
+    _expect(lambda: next(silent.stream), C.CANCELLED, "a session's subscribe message did not come within 0.3 s")
+    silent.close()
+    assert fleet.wait_for_vehicles(1, 0.2) == []

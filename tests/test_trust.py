@@ -79,6 +79,8 @@ def test_forged_identities_are_refused_on_every_rpc_and_the_run_is_unchanged(tmp
             "Join": lambda: mec.Join(pb.JoinRequest(protocol_version=1, vehicle_id=2, v2v_address="127.0.0.1:1"),
                                      timeout=10),
             "Subscribe": lambda: next(mec.Subscribe(pb.SubscribeRequest(protocol_version=1, vehicle_id=2), timeout=10)),
+            "Session": lambda: next(mec.Session(iter([pb.SessionMessage(
+                subscribe=pb.SubscribeRequest(protocol_version=1, vehicle_id=2))]), timeout=10)),
             "ReportFeedback": lambda: mec.ReportFeedback(pb.Feedback(
                 protocol_version=1, vehicle_id=2, round=1, num_samples=10, label_histogram=[10, 0, 0],
                 batch_seconds=0.0, preferences=[0.1]), timeout=10),
@@ -100,6 +102,10 @@ def test_forged_identities_are_refused_on_every_rpc_and_the_run_is_unchanged(tmp
         stream = mec.Subscribe(pb.SubscribeRequest(protocol_version=1, vehicle_id=1), timeout=10)
         assert _refusal(lambda: next(stream)).code() == grpc.StatusCode.ALREADY_EXISTS
         stream.cancel()
+        session = mec.Session(iter([pb.SessionMessage(subscribe=pb.SubscribeRequest(protocol_version=1, vehicle_id=1))]),
+                              timeout=10)
+        assert _refusal(lambda: next(session)).code() == grpc.StatusCode.ALREADY_EXISTS
+        session.cancel()
         # V2V: at vehicle 0's head service, vehicle 1's certificate speaking for 2, and vehicle 1 as itself
         v2v = rpc.V2VStub(_client(_v2v_addresses(server)[0], one, host_name=pki.vehicle_host_name(0)))
         error = _refusal(lambda: v2v.Submit(update_chunks(_header(2), np.zeros(4, np.float32)), timeout=10))

@@ -3,7 +3,7 @@
 A server process runs the MEC service (:class:`~cvfl.server.service.RemoteFleet`,
 on its asyncio loop) for N vehicles. Load-generator processes open the N vehicle
 sessions over loopback, each on its own connection as a real vehicle would: Join,
-a Subscribe stream held open, and at every EVALUATE a ReportFeedback, after a
+a Session stream held open, and at every EVALUATE a feedback message on it, after a
 FetchModel of each version unless the EVALUATE carried the versions (models of at most
 :data:`~cvfl.server.service.INLINE_MODEL_BYTES` do). The server then runs Step 1 ``rounds`` times, and reports, per
 round, the seconds from sending EVALUATE to the last feedback and how many arrived,
@@ -72,9 +72,12 @@ async def _vehicle(address: str, vehicle_id: int, gate: asyncio.Semaphore, fetch
         async with gate:
             await stub.Join(pb.JoinRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=vehicle_id,
                                            v2v_address="127.0.0.1:9"), wait_for_ready=True, timeout=120)
-        stream = stub.Subscribe(pb.SubscribeRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=vehicle_id))
-        async for instruction in stream:
+        session = stub.Session()  # as a vehicle: instructions in, Step 1 feedback out, on one stream
+        await session.write(pb.SessionMessage(subscribe=pb.SubscribeRequest(protocol_version=PROTOCOL_VERSION,
+                                                                            vehicle_id=vehicle_id)))
+        async for instruction in session:
             if instruction.kind == pb.Instruction.SHUTDOWN:
+                session.cancel()
                 return
             if instruction.kind != pb.Instruction.EVALUATE:
                 continue
@@ -82,9 +85,9 @@ async def _vehicle(address: str, vehicle_id: int, gate: asyncio.Semaphore, fetch
                 async for _ in stub.FetchModel(pb.FetchModelRequest(protocol_version=PROTOCOL_VERSION,
                                                                     round=instruction.round, model_version=version)):
                     pass
-            await stub.ReportFeedback(pb.Feedback(
+            await session.write(pb.SessionMessage(feedback=pb.Feedback(
                 protocol_version=PROTOCOL_VERSION, vehicle_id=vehicle_id, round=instruction.round, num_samples=10,
-                label_histogram=[1] * 10, batch_seconds=0.01, preferences=[0.5] * instruction.num_versions))
+                label_histogram=[1] * 10, batch_seconds=0.01, preferences=[0.5] * instruction.num_versions)))
 
 
 def _generator(address: str, ids: list[int], timeout_s: float, fetch: bool) -> None:

@@ -1,9 +1,10 @@
 """The asyncio side of a process: one event loop in a thread, the ``grpc.aio`` servers on it, and waits on it.
 
 The MEC service and every V2V service of a process (a host of many vehicles has one
-per vehicle) serve on a single event loop: an open stream costs a coroutine, not a
-thread. The rest of the program stays synchronous — the round engine and the agents
-call into the services under a lock and wake the loop's waiters with :class:`Signal`.
+per vehicle) serve on a single event loop, and a vehicle process's vehicles run on it
+as coroutines (:mod:`cvfl.vehicle.client`): an open stream costs a coroutine, not a
+thread. The server's round engine stays synchronous: it calls into the service under a
+lock and wakes the loop's waiters with :class:`Signal`.
 """
 
 from __future__ import annotations

@@ -32,7 +32,7 @@ CALLS_PER_CALLER = 4
 STREAMS_PER_CALLER = {"Upload": 1, "Submit": 1}
 """Upload streams one caller may hold at once."""
 
-UNLIMITED = ("Subscribe",)
+UNLIMITED = ("Subscribe", "Session")
 """Methods outside the per-caller budget and the call deadline: a session holds one stream (the service enforces it)."""
 
 

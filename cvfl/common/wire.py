@@ -146,6 +146,32 @@ def server_stream(handler: Callable, reply_type: type[Message], gate, method: st
     return grpc.unary_stream_rpc_method_handler(call, response_serializer=reply_type.SerializeToString)
 
 
+def bidi_stream(handler: Callable, reply_type: type[Message], gate, method: str) -> grpc.RpcMethodHandler:
+    """Return an asyncio bidirectional-stream handler: ``handler(raw_messages, context, caller)`` is an async
+    generator reading an async iterator of raw messages."""
+
+    async def call(raw_iterator: AsyncIterator[bytes], context: grpc.aio.ServicerContext):
+        try:
+            async with gate.admit(context, method) as caller:
+                async for reply in handler(raw_iterator, context, caller):
+                    yield reply
+        except Rejected as exc:
+            await _abort(context, exc)
+
+    return grpc.stream_stream_rpc_method_handler(call, response_serializer=reply_type.SerializeToString)
+
+
+async def first_message(raw_iterator: AsyncIterator[bytes], what: str) -> bytes:
+    """Return the first raw message of a stream; Rejected when there is none or it does not come within
+    :data:`FIRST_CHUNK_S` (``what`` names it)."""
+    try:
+        return await asyncio.wait_for(anext(aiter(raw_iterator)), FIRST_CHUNK_S)
+    except StopAsyncIteration:
+        raise Rejected(grpc.StatusCode.INVALID_ARGUMENT, f"empty stream: {what} must come first") from None
+    except TimeoutError:
+        raise Rejected(grpc.StatusCode.CANCELLED, f"{what} did not come within {FIRST_CHUNK_S:g} s") from None
+
+
 # -- updates ----------------------------------------------------------------------
 
 
@@ -158,7 +184,8 @@ def update_chunks(header: pb.UpdateHeader, delta: np.ndarray) -> Iterator[pb.Upd
 
 
 FIRST_CHUNK_S = 10.0
-"""Wall-clock seconds a receiver waits for the first chunk of an update stream before cancelling it."""
+"""Wall-clock seconds a receiver waits for the first message of a stream (an update's header, a session's
+subscription) before cancelling it."""
 
 
 async def read_update(
@@ -171,12 +198,7 @@ async def read_update(
     one that sends more than its header announces is cut off there, not read to its end.
     """
     iterator = aiter(raw_iterator)
-    try:
-        first = parse(pb.UpdateChunk, await asyncio.wait_for(anext(iterator), FIRST_CHUNK_S))
-    except StopAsyncIteration:
-        raise Rejected(grpc.StatusCode.INVALID_ARGUMENT, "empty update stream: send a header chunk first") from None
-    except TimeoutError:
-        raise Rejected(grpc.StatusCode.CANCELLED, f"no header chunk within {FIRST_CHUNK_S:g} s") from None
+    first = parse(pb.UpdateChunk, await first_message(iterator, "a header chunk"))
     if not first.HasField("header"):
         raise Rejected(grpc.StatusCode.INVALID_ARGUMENT, "the first chunk of an update must carry its header")
     header = first.header

@@ -34,8 +34,10 @@ from cvfl.common.tls import Tls
 from cvfl.common.wire import (
     PROTOCOL_VERSION,
     Rejected,
+    bidi_stream,
     check_protocol,
     client_stream,
+    first_message,
     parse,
     read_update,
     reported_losses,
@@ -63,7 +65,7 @@ class VehicleLink:
     vehicle_id: int
     v2v_address: str
     serial: int | None = None  # its certificate's, with TLS (revocation closes the session)
-    instructions: asyncio.Queue = field(default_factory=asyncio.Queue)
+    instructions: asyncio.Queue = field(default_factory=asyncio.Queue)  # also: a Rejected that ends the session
     gone: bool = False  # its subscription ended: the id is free again
 
     def send(self, instruction: pb.Instruction | None) -> None:
@@ -116,6 +118,7 @@ class RemoteFleet:
 
     def handlers(self) -> list[grpc.GenericRpcHandler]:
         kinds = {"Join": (unary, self._join, pb.JoinReply), "Subscribe": (server_stream, self._subscribe, pb.Instruction),
+                 "Session": (bidi_stream, self._session, pb.Instruction),
                  "FetchModel": (server_stream, self._fetch_model, pb.TensorChunk),
                  "ReportFeedback": (unary, self._report_feedback, pb.Ack), "Upload": (client_stream, self._upload, pb.Ack)}
         return [grpc.method_handlers_generic_handler("cvfl.v1.Mec", {
@@ -158,7 +161,45 @@ class RemoteFleet:
                             num_parameters=self.num_parameters, vehicle_id=vehicle_id)
 
     async def _subscribe(self, raw: bytes, context, caller: Caller) -> AsyncIterator[pb.Instruction]:
-        request = parse(pb.SubscribeRequest, raw)
+        link = self._open_session(parse(pb.SubscribeRequest, raw), caller)
+        async for instruction in self._instructions(link):
+            yield instruction
+
+    async def _session(self, raw_iterator, context, caller: Caller) -> AsyncIterator[pb.Instruction]:
+        """Subscribe, with the vehicle's Step 1 feedback arriving on the same stream (no call per round)."""
+        first = parse(pb.SessionMessage, await first_message(raw_iterator, "a session's subscribe message"))
+        if first.WhichOneof("body") != "subscribe":
+            raise Rejected(grpc.StatusCode.INVALID_ARGUMENT, "a session starts with its subscribe message")
+        link = self._open_session(first.subscribe, caller)
+        reader = asyncio.create_task(self._read_session(raw_iterator, link, caller))
+        try:
+            async for instruction in self._instructions(link):
+                yield instruction
+        finally:
+            reader.cancel()
+
+    async def _read_session(self, raw_iterator, link: VehicleLink, caller: Caller) -> None:
+        """Record the feedback a session carries. A feedback too late or twice is dropped (logged), as a refused
+        ReportFeedback would be; a message that is not the vehicle's own valid feedback ends the session."""
+        try:
+            async for raw in raw_iterator:
+                message = parse(pb.SessionMessage, raw)
+                if message.WhichOneof("body") != "feedback":
+                    raise Rejected(grpc.StatusCode.INVALID_ARGUMENT, "after subscribe, a session carries only feedback")
+                if message.feedback.vehicle_id != link.vehicle_id:  # a session speaks for its own vehicle only
+                    log.warning("refused: vehicle %d's session carried feedback of vehicle %d", link.vehicle_id,
+                                message.feedback.vehicle_id)
+                    raise Rejected(grpc.StatusCode.PERMISSION_DENIED, "not authorized")
+                try:
+                    self._record_feedback(message.feedback, caller)
+                except Rejected as exc:
+                    if exc.code not in (grpc.StatusCode.FAILED_PRECONDITION, grpc.StatusCode.ALREADY_EXISTS):
+                        raise
+                    log.info("vehicle %d: feedback dropped: %s", link.vehicle_id, exc.detail)
+        except Rejected as exc:
+            link.instructions.put_nowait(exc)  # the session's stream ends with this refusal
+
+    def _open_session(self, request: pb.SubscribeRequest, caller: Caller) -> VehicleLink:
         check_protocol(request.protocol_version, f"vehicle {request.vehicle_id}")
         authorize(caller, request.vehicle_id)
         with self._cond:
@@ -171,11 +212,17 @@ class RemoteFleet:
             self._cond.notify_all()
         if self.on_join is not None:
             self.on_join(request.vehicle_id)
+        return link
+
+    async def _instructions(self, link: VehicleLink) -> AsyncIterator[pb.Instruction]:
+        """Yield the session's instructions until it ends; then free its id (the vehicle may join again)."""
         try:  # a stream that ends (the vehicle gone) cancels this coroutine at its await
             while True:
                 instruction = await link.instructions.get()
                 if instruction is None:
                     return
+                if isinstance(instruction, Rejected):
+                    raise instruction
                 instruction.protocol_version = PROTOCOL_VERSION
                 yield instruction
                 if instruction.kind == pb.Instruction.SHUTDOWN:
@@ -213,7 +260,11 @@ class RemoteFleet:
             raise Rejected(grpc.StatusCode.FAILED_PRECONDITION, f"future round {round_index}: the server is in round {self.round}")
 
     def _report_feedback(self, raw: bytes, context, caller: Caller) -> pb.Ack:
-        request = parse(pb.Feedback, raw)
+        self._record_feedback(parse(pb.Feedback, raw), caller)
+        return pb.Ack(detail="feedback recorded", protocol_version=PROTOCOL_VERSION)
+
+    def _record_feedback(self, request: pb.Feedback, caller: Caller) -> None:
+        """Keep a vehicle's Step 1 feedback for the round collecting it; Rejected saying why it is not kept."""
         check_protocol(request.protocol_version, f"vehicle {request.vehicle_id}")
         authorize(caller, request.vehicle_id)
         with self._cond:
@@ -237,7 +288,6 @@ class RemoteFleet:
                 request.vehicle_id, int(request.num_samples), histogram, float(request.batch_seconds), preferences)
             self.samples[request.vehicle_id] = int(request.num_samples)
             self._arrived(request.vehicle_id)
-        return pb.Ack(detail="feedback recorded", protocol_version=PROTOCOL_VERSION)
 
     async def _upload(self, raw_iterator, context, caller: Caller) -> pb.Ack:
         header, read_tensor = await read_update(raw_iterator, self.num_parameters, self.max_bytes)

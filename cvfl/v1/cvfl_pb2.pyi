@@ -151,6 +151,14 @@ class Feedback(_message.Message):
     preferences: _containers.RepeatedScalarFieldContainer[float]
     def __init__(self, protocol_version: _Optional[int] = ..., vehicle_id: _Optional[int] = ..., round: _Optional[int] = ..., num_samples: _Optional[int] = ..., label_histogram: _Optional[_Iterable[int]] = ..., batch_seconds: _Optional[float] = ..., preferences: _Optional[_Iterable[float]] = ...) -> None: ...
 
+class SessionMessage(_message.Message):
+    __slots__ = ("subscribe", "feedback")
+    SUBSCRIBE_FIELD_NUMBER: _ClassVar[int]
+    FEEDBACK_FIELD_NUMBER: _ClassVar[int]
+    subscribe: SubscribeRequest
+    feedback: Feedback
+    def __init__(self, subscribe: _Optional[_Union[SubscribeRequest, _Mapping]] = ..., feedback: _Optional[_Union[Feedback, _Mapping]] = ...) -> None: ...
+
 class Ack(_message.Message):
     __slots__ = ("detail", "protocol_version")
     DETAIL_FIELD_NUMBER: _ClassVar[int]

@@ -44,6 +44,11 @@ class MecStub:
                 request_serializer=cvfl_dot_v1_dot_cvfl__pb2.SubscribeRequest.SerializeToString,
                 response_deserializer=cvfl_dot_v1_dot_cvfl__pb2.Instruction.FromString,
                 _registered_method=True)
+        self.Session = channel.stream_stream(
+                '/cvfl.v1.Mec/Session',
+                request_serializer=cvfl_dot_v1_dot_cvfl__pb2.SessionMessage.SerializeToString,
+                response_deserializer=cvfl_dot_v1_dot_cvfl__pb2.Instruction.FromString,
+                _registered_method=True)
         self.FetchModel = channel.unary_stream(
                 '/cvfl.v1.Mec/FetchModel',
                 request_serializer=cvfl_dot_v1_dot_cvfl__pb2.FetchModelRequest.SerializeToString,
@@ -72,6 +77,13 @@ class MecServicer:
 
     def Subscribe(self, request, context):
         """Missing associated documentation comment in .proto file."""
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def Session(self, request_iterator, context):
+        """A session that also carries the vehicle's Step 1 feedback: one stream each way instead of a call per round.
+        """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
@@ -106,6 +118,11 @@ def add_MecServicer_to_server(servicer, server):
             'Subscribe': grpc.unary_stream_rpc_method_handler(
                     servicer.Subscribe,
                     request_deserializer=cvfl_dot_v1_dot_cvfl__pb2.SubscribeRequest.FromString,
+                    response_serializer=cvfl_dot_v1_dot_cvfl__pb2.Instruction.SerializeToString,
+            ),
+            'Session': grpc.stream_stream_rpc_method_handler(
+                    servicer.Session,
+                    request_deserializer=cvfl_dot_v1_dot_cvfl__pb2.SessionMessage.FromString,
                     response_serializer=cvfl_dot_v1_dot_cvfl__pb2.Instruction.SerializeToString,
             ),
             'FetchModel': grpc.unary_stream_rpc_method_handler(
@@ -177,6 +194,33 @@ class Mec:
             target,
             '/cvfl.v1.Mec/Subscribe',
             cvfl_dot_v1_dot_cvfl__pb2.SubscribeRequest.SerializeToString,
+            cvfl_dot_v1_dot_cvfl__pb2.Instruction.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def Session(request_iterator,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.stream_stream(
+            request_iterator,
+            target,
+            '/cvfl.v1.Mec/Session',
+            cvfl_dot_v1_dot_cvfl__pb2.SessionMessage.SerializeToString,
             cvfl_dot_v1_dot_cvfl__pb2.Instruction.FromString,
             options,
             channel_credentials,

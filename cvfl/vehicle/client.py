@@ -189,6 +189,7 @@ class VehicleSession:
         self.vehicle_id = vehicle_id
         self.tls = tls
         self._heads: dict[tuple[str, int], grpc.aio.Channel] = {}  # (address, head id) → channel to its V2V service
+        self._stream: grpc.aio.StreamStreamCall | None = None  # the session: instructions in, feedback out
         self.mec = mec
         self.head = head
         self.num_parameters = num_parameters
@@ -206,9 +207,14 @@ class VehicleSession:
         torch.optim.SGD(self.model.parameters(), lr=0.1)
 
     async def follow(self) -> bool:
-        """Follow the server's instruction stream; return True at SHUTDOWN, False when the session was lost."""
-        stream = self.mec.Subscribe(pb.SubscribeRequest(protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id))
+        """Follow the server's instruction stream; return True at SHUTDOWN, False when the session was lost.
+
+        The session is one stream each way (``Session``): instructions come in, Step 1 feedback goes out.
+        """
+        stream = self._stream = self.mec.Session()
         try:
+            await self._send(pb.SessionMessage(subscribe=pb.SubscribeRequest(protocol_version=PROTOCOL_VERSION,
+                                                                             vehicle_id=self.vehicle_id)))
             async for instruction in stream:
                 check_reply(instruction.protocol_version, "the server")
                 if instruction.kind == pb.Instruction.SHUTDOWN:
@@ -275,7 +281,14 @@ class VehicleSession:
             num_samples=self.agent.num_samples, label_histogram=[int(c) for c in self.agent.label_histogram],
             batch_seconds=self.agent.batch_seconds, preferences=[float(p) for p in preferences],
         )
-        await self._call(self.mec.ReportFeedback, lambda: feedback)
+        await self._send(pb.SessionMessage(feedback=feedback))
+
+    async def _send(self, message: pb.SessionMessage) -> None:
+        """Send ``message`` on the session; a session already broken says so on its read side, so it is logged."""
+        try:
+            await self._stream.write(message)
+        except (grpc.RpcError, asyncio.InvalidStateError) as exc:
+            log.warning("vehicle %d: session message not sent: %s", self.vehicle_id, exc)
 
     async def _wait_emulated(self, start: float, emulated_s: float) -> None:
         """With network.time_scale > 0, sleep until the scaled emulated time ``emulated_s`` of the round."""
