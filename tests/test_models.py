@@ -37,3 +37,18 @@ def test_flat_round_trip_and_shape_check():
         set_flat(model, flat[:-1])
     with pytest.raises(ValueError, match="unknown model"):
         build_model("resnet")
+
+
+def test_a_read_only_parameter_vector_is_loaded_without_a_warning_and_never_aliased():
+    import warnings
+
+    model = build_model("mlp", 10)
+    flat = np.arange(get_flat(model).size, dtype=np.float32) / 1e4
+    flat.flags.writeable = False  # as a host's vehicles share a downloaded model
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        set_flat(model, flat)
+    np.testing.assert_array_equal(get_flat(model), flat)
+    with torch.no_grad():
+        next(model.parameters()).add_(1.0)  # training the model leaves the shared vector as it was
+    assert flat[0] == 0.0 and get_flat(model)[0] == 1.0

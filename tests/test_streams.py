@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import threading
 import time
 
@@ -42,3 +43,16 @@ def test_a_signal_wakes_a_waiter_when_another_thread_changes_the_state():
     threading.Thread(target=change).start()
     ready, waited = aio.run(wait(30))
     assert ready and waited < 10  # woken by the notify, not by the timeout
+
+
+def test_a_signal_notified_on_its_own_loop_wakes_its_waiter_there():
+    state, signal = {"ready": False}, aio.Signal()
+
+    async def scenario() -> bool:
+        waiter = asyncio.ensure_future(signal.wait_for(lambda: state["ready"], 30))
+        await asyncio.sleep(0.05)  # the waiter is registered
+        state["ready"] = True
+        signal.notify()  # a coroutine on the loop (a member's submission) changes the state
+        return await asyncio.wait_for(waiter, 5)
+
+    assert aio.run(scenario()) is True

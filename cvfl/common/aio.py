@@ -54,6 +54,13 @@ def run(coroutine: Coroutine[Any, Any, Any], timeout_s: float | None = None) -> 
         raise
 
 
+def _running_loop() -> asyncio.AbstractEventLoop | None:
+    try:
+        return asyncio.get_running_loop()
+    except RuntimeError:
+        return None
+
+
 class Signal:
     """Wakes the loop's coroutines waiting on state that other threads change (under their own lock)."""
 
@@ -62,8 +69,11 @@ class Signal:
         self._waiters: set[asyncio.Future] = set()
 
     def notify(self) -> None:
-        """Wake every waiter to check its predicate again (any thread)."""
-        self._loop.call_soon_threadsafe(self._wake)
+        """Wake every waiter to check its predicate again (any thread; on the loop's own, without waking it)."""
+        if _running_loop() is self._loop:
+            self._wake()
+        else:
+            self._loop.call_soon_threadsafe(self._wake)
 
     def _wake(self) -> None:
         for waiter in self._waiters:

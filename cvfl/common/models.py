@@ -6,6 +6,8 @@ softmax before NLLLoss (MLP) or feeds logits to NLLLoss (CNN); neither is done h
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import torch
 from torch import nn
@@ -73,7 +75,7 @@ def set_flat(model: nn.Module, flat: np.ndarray) -> None:
     expected = sum(p.numel() for p in model.parameters())
     if flat.shape != (expected,):
         raise ValueError(f"parameter vector has shape {flat.shape}, the model needs ({expected},)")
-    source = torch.from_numpy(np.require(flat, np.float32, ["C", "W"]))  # a read-only (shared) vector is copied
+    source = _read_only_tensor(np.require(flat, np.float32, ["C"]))
     offset = 0
     with torch.no_grad():
         for p in model.parameters():
@@ -81,6 +83,16 @@ def set_flat(model: nn.Module, flat: np.ndarray) -> None:
             # ``flat``, so training would silently overwrite the caller's array.
             p.copy_(source[offset : offset + p.numel()].view_as(p))
             offset += p.numel()
+
+
+def _read_only_tensor(array: np.ndarray) -> torch.Tensor:
+    """Return a tensor viewing ``array``, which may be read-only (a model shared by a host's vehicles): it is only
+    read from, so it is not copied first."""
+    if array.flags.writeable:
+        return torch.from_numpy(array)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "The given NumPy array is not writable")
+        return torch.from_numpy(array)
 
 
 def serialized_size_bits(model: nn.Module) -> int:
