@@ -164,3 +164,32 @@ def test_a_host_raises_its_open_file_limit_or_says_in_one_line_why_it_cannot(mon
     with pytest.raises(CvflError, match="500 vehicles need about 8000 open files, but this process may open at most 4096"):
         limits.ensure_open_files(8000, "500 vehicles")
     assert calls == [(2064, 4096)]
+
+
+def test_a_hosts_computing_runs_in_turn_on_one_thread_and_each_vehicle_gets_its_own_result():
+    import asyncio
+    import threading
+
+    from cvfl.vehicle.host import Compute
+
+    compute, ran = Compute(), []
+
+    def work(k):
+        ran.append((k, threading.current_thread().name))
+        if k == 7:
+            raise ValueError("vehicle 7's model diverged")
+        return k * k
+
+    async def scenario():
+        loop_thread = threading.current_thread().name
+        waiting = [asyncio.ensure_future(compute.run(lambda k=k: work(k))) for k in range(40)]  # more than a batch
+        waiting[3].cancel()  # a vehicle that went away: the others still get theirs
+        results = await asyncio.gather(*waiting, return_exceptions=True)
+        return loop_thread, results
+
+    loop_thread, results = asyncio.run(scenario())
+    assert isinstance(results[3], asyncio.CancelledError)
+    assert isinstance(results[7], ValueError) and "diverged" in str(results[7])
+    assert [r for k, r in enumerate(results) if k not in (3, 7)] == [k * k for k in range(40) if k not in (3, 7)]
+    assert [k for k, _ in ran] == [k for k in range(40) if k != 3]  # in the order asked; 3 left before asking
+    assert len({name for _, name in ran}) == 1 and ran[0][1] != loop_thread  # one compute thread, not the loop's

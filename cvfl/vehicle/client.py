@@ -12,7 +12,6 @@ import json
 import logging
 import time
 from collections.abc import Awaitable, Callable, Sequence
-from typing import TypeVar
 
 import grpc
 import numpy as np
@@ -51,7 +50,6 @@ V2V_CALLS = 64
 
 MAX_BYTES = 4 * 1024 * 1024
 
-T = TypeVar("T")
 
 
 class VehicleProcess:
@@ -118,7 +116,7 @@ class VehicleProcess:
             v2v.add_generic_rpc_handlers(tuple(head.handlers()))
             await v2v.start()
             # loading the data set and building the model take seconds: on the compute thread, not the loop
-            session = await asyncio.get_running_loop().run_in_executor(self.shared.compute, lambda: VehicleSession(
+            session = await self.shared.compute.run(lambda: VehicleSession(
                 vehicle_id, config, mec, head, num_parameters, self.tls, self.attack, self.shared, reply.config_toml))
             log.info("vehicle %d joined, V2V at %s, %d samples", vehicle_id, address, session.agent.num_samples)
             while not await session.follow():
@@ -236,10 +234,6 @@ class VehicleSession:
             stream.cancel()  # closing our end is the acknowledgement of SHUTDOWN the server waits for
         return False  # the stream ended without SHUTDOWN: the server went away or ended this session
 
-    async def _compute(self, work: Callable[[], T]) -> T:
-        """Return ``work()``, run on the process's compute thread when the vehicles before it are done."""
-        return await asyncio.get_running_loop().run_in_executor(self.shared.compute, work)
-
     async def _fetch(self, round_index: int, version: int) -> np.ndarray:
         """Return model ``version`` of the round (fetched once per process: Step 1 and training, and the other
         vehicles here, use the same), retrying transient refusals within the round's grace."""
@@ -275,7 +269,7 @@ class VehicleSession:
         versions = [await self.shared.models.get(instruction.round, v, fetch)
                     for v, fetch in enumerate(self._sources(instruction))]
         self.head.begin(instruction.round, None)
-        preferences = await self._compute(lambda: self.agent.evaluate(self.model, versions))
+        preferences = await self.shared.compute.run(lambda: self.agent.evaluate(self.model, versions))
         feedback = pb.Feedback(
             protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id, round=instruction.round,
             num_samples=self.agent.num_samples, label_histogram=[int(c) for c in self.agent.label_histogram],
@@ -300,7 +294,8 @@ class VehicleSession:
         plan, round_index = instruction.plan, instruction.round
         self.head.begin(round_index, plan)  # before training: members may be quicker than us
         params = await self._fetch(round_index, plan.model_version)
-        update, loss = await self._compute(lambda: self.agent.train(self.model, params, plan.model_version, round_index))
+        update, loss = await self.shared.compute.run(
+            lambda: self.agent.train(self.model, params, plan.model_version, round_index))
         header = pb.UpdateHeader(protocol_version=PROTOCOL_VERSION, vehicle_id=self.vehicle_id, round=round_index,
                                  model_version=plan.model_version, num_samples=update.num_samples, train_loss=loss)
         if plan.role == "member":
@@ -314,7 +309,7 @@ class VehicleSession:
             accepted = self.agent.as_head(accepted, round_index)
             members = sorted(accepted)
             weight = {slot.vehicle_id: slot.weight for slot in plan.members}  # bounded claims, as the MEC planned
-            cluster = await self._compute(lambda: aggregate_cluster(
+            cluster = await self.shared.compute.run(lambda: aggregate_cluster(
                 self.algorithm, [reweighted(update, plan.weight)] + [reweighted(accepted[m], weight[m]) for m in members]))
             kept, left_out = cluster.split(members)
             # the header states the claims (the MEC checks them); the aggregate weighs the bounded ones

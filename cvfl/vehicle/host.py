@@ -20,6 +20,7 @@ import logging
 import threading
 from collections.abc import Awaitable, Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -29,6 +30,7 @@ from cvfl.common.population import VehicleData, make_population
 from cvfl.common.task import load_task
 
 log = logging.getLogger("cvfl.vehicle")
+T = TypeVar("T")
 
 
 def parse_vehicle_ids(text: str) -> tuple[int, ...]:
@@ -80,6 +82,61 @@ class ModelCache:
             return params
 
 
+class Compute:
+    """The vehicles' computing (training, evaluation, loading the data set), one piece of work at a time on one thread
+    beside the event loop that carries their calls.
+
+    The loop learns of finished work a batch at a time: at most :data:`BATCH` pieces, or
+    as many as were queued. Each hand-over wakes the loop and moves the interpreter lock
+    between the two threads, and in Step 1 a host has hundreds of evaluations queued
+    (decisions #114). A waiter that is cancelled only loses its result.
+    """
+
+    BATCH = 16
+
+    def __init__(self) -> None:
+        self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cvfl-compute")
+        self._lock = threading.Lock()
+        self._queued: list[tuple[Callable[[], Any], asyncio.Future]] = []
+        self._working = False  # a drain of the queue is running on the compute thread
+
+    async def run(self, work: Callable[[], T]) -> T:
+        """Return ``work()``, computed on the compute thread after the work queued before it."""
+        loop = asyncio.get_running_loop()
+        result = loop.create_future()
+        with self._lock:
+            self._queued.append((work, result))
+            start, self._working = not self._working, True
+        if start:
+            self._thread.submit(self._drain, loop)
+        return await result
+
+    def _drain(self, loop: asyncio.AbstractEventLoop) -> None:
+        while True:
+            with self._lock:
+                batch, self._queued = self._queued[:self.BATCH], self._queued[self.BATCH:]
+                if not batch:
+                    self._working = False
+                    return
+            done = []
+            for work, result in batch:
+                try:
+                    done.append((result, work(), None))
+                except BaseException as exc:  # noqa: BLE001 — it belongs to the vehicle that asked for the work
+                    done.append((result, None, exc))
+            loop.call_soon_threadsafe(_settle, done)
+
+
+def _settle(done: list[tuple[asyncio.Future, Any, BaseException | None]]) -> None:
+    for result, value, exc in done:
+        if result.cancelled():
+            continue
+        if exc is None:
+            result.set_result(value)
+        else:
+            result.set_exception(exc)
+
+
 class SharedData:
     """The task and the partition, loaded once for the ``expected`` vehicles of this process, and the models
     they download (:class:`ModelCache`).
@@ -91,8 +148,7 @@ class SharedData:
     def __init__(self, expected: int = 1) -> None:
         self.expected = expected
         self.models = ModelCache()
-        # training and evaluation, one vehicle at a time, beside the event loop that carries every vehicle's calls
-        self.compute = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cvfl-compute")
+        self.compute = Compute()  # training and evaluation, one vehicle at a time, beside the event loop
         self._lock = threading.Lock()
         self._key: str | None = None
         self._task = None
