@@ -134,31 +134,29 @@ def client_stream(handler: Callable, reply_type: type[Message], gate, method: st
 
 def server_stream(handler: Callable, reply_type: type[Message], gate, method: str) -> grpc.RpcMethodHandler:
     """Return an asyncio server-stream handler: ``handler(raw, context, caller)`` is an async generator."""
-
-    async def call(raw: bytes, context: grpc.aio.ServicerContext):
-        try:
-            async with gate.admit(context, method) as caller:
-                async for reply in handler(raw, context, caller):
-                    yield reply
-        except Rejected as exc:
-            await _abort(context, exc)
-
-    return grpc.unary_stream_rpc_method_handler(call, response_serializer=reply_type.SerializeToString)
+    return grpc.unary_stream_rpc_method_handler(_streaming(handler, gate, method),
+                                                response_serializer=reply_type.SerializeToString)
 
 
 def bidi_stream(handler: Callable, reply_type: type[Message], gate, method: str) -> grpc.RpcMethodHandler:
     """Return an asyncio bidirectional-stream handler: ``handler(raw_messages, context, caller)`` is an async
     generator reading an async iterator of raw messages."""
+    return grpc.stream_stream_rpc_method_handler(_streaming(handler, gate, method),
+                                                 response_serializer=reply_type.SerializeToString)
 
-    async def call(raw_iterator: AsyncIterator[bytes], context: grpc.aio.ServicerContext):
+
+def _streaming(handler: Callable, gate, method: str) -> Callable:
+    """Return the body of a handler that streams its replies: admitted by ``gate``, a refusal ends the stream."""
+
+    async def call(request, context: grpc.aio.ServicerContext):  # one raw request, or an async iterator of them
         try:
             async with gate.admit(context, method) as caller:
-                async for reply in handler(raw_iterator, context, caller):
+                async for reply in handler(request, context, caller):
                     yield reply
         except Rejected as exc:
             await _abort(context, exc)
 
-    return grpc.stream_stream_rpc_method_handler(call, response_serializer=reply_type.SerializeToString)
+    return call
 
 
 async def first_message(raw_iterator: AsyncIterator[bytes], what: str) -> bytes:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import threading
+import time
 from collections.abc import Awaitable, Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, TypeVar
@@ -86,13 +87,16 @@ class Compute:
     """The vehicles' computing (training, evaluation, loading the data set), one piece of work at a time on one thread
     beside the event loop that carries their calls.
 
-    The loop learns of finished work a batch at a time: at most :data:`BATCH` pieces, or
-    as many as were queued. Each hand-over wakes the loop and moves the interpreter lock
-    between the two threads, and in Step 1 a host has hundreds of evaluations queued
-    (decisions #114). A waiter that is cancelled only loses its result.
+    The loop learns of finished work a batch at a time: up to :data:`BATCH` short pieces
+    that together took less than :data:`HOLD_S`, or what is done when the queue is empty.
+    Each hand-over wakes the loop and moves the interpreter lock between the two threads,
+    and in Step 1 a host has hundreds of evaluations queued (decisions #114); a piece as
+    long as a training hands its result back at once. A waiter that is cancelled only
+    loses its result.
     """
 
     BATCH = 16
+    HOLD_S = 0.005  # results are held back while the work since the first of them is shorter (a training's is not)
 
     def __init__(self) -> None:
         self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cvfl-compute")
@@ -112,18 +116,23 @@ class Compute:
         return await result
 
     def _drain(self, loop: asyncio.AbstractEventLoop) -> None:
+        done: list[tuple[asyncio.Future, Any, BaseException | None]] = []
+        held_since = 0.0
         while True:
             with self._lock:
-                batch, self._queued = self._queued[:self.BATCH], self._queued[self.BATCH:]
-                if not batch:
+                if not self._queued:
                     self._working = False
-                    return
-            done = []
-            for work, result in batch:
-                try:
-                    done.append((result, work(), None))
-                except BaseException as exc:  # noqa: BLE001 — it belongs to the vehicle that asked for the work
-                    done.append((result, None, exc))
+                    break
+                work, result = self._queued.pop(0)
+            held_since = time.monotonic() if not done else held_since  # when the held work began
+            try:
+                done.append((result, work(), None))
+            except BaseException as exc:  # noqa: BLE001 — it belongs to the vehicle that asked for the work
+                done.append((result, None, exc))
+            if len(done) >= self.BATCH or time.monotonic() - held_since >= self.HOLD_S:
+                loop.call_soon_threadsafe(_settle, done)
+                done = []
+        if done:
             loop.call_soon_threadsafe(_settle, done)
 
 
