@@ -136,6 +136,60 @@ def test_a_hosts_vehicles_download_each_model_once_and_a_failed_download_is_not_
     asyncio.run(scenario())
 
 
+def test_when_a_shared_download_fails_its_vehicle_hears_why_and_one_other_fetches_for_the_rest():
+    import asyncio
+
+    import numpy as np
+
+    from cvfl.vehicle.host import ModelCache
+
+    cache, calls = ModelCache(), []
+
+    def fetch_as(name, fails):
+        async def fetch():
+            calls.append(name)
+            await asyncio.sleep(0.05)
+            if fails:
+                raise RuntimeError(f"{name}'s download was refused")
+            return np.full(3, len(calls), np.float32)
+        return fetch
+
+    async def scenario():
+        got = await asyncio.gather(cache.get(1, 0, fetch_as("a", True)),
+                                   *(cache.get(1, 0, fetch_as(n, False)) for n in "bcd"), return_exceptions=True)
+        assert isinstance(got[0], RuntimeError) and "a's download" in str(got[0])
+        assert calls == ["a", "b"]  # after a's failure b fetched, and c and d waited for b's download
+        assert all(g is got[1] for g in got[1:]) and got[1][0] == 2
+
+    asyncio.run(scenario())
+
+
+def test_a_vehicle_cancelled_while_it_downloads_does_not_cancel_the_download_its_neighbours_await():
+    import asyncio
+
+    import numpy as np
+
+    from cvfl.vehicle.host import ModelCache
+
+    cache, calls = ModelCache(), []
+
+    async def fetch():
+        calls.append(1)
+        await asyncio.sleep(0.1)
+        return np.ones(2, np.float32)
+
+    async def scenario():
+        first = asyncio.create_task(cache.get(4, 0, fetch))
+        await asyncio.sleep(0.01)  # first's download is under way
+        others = asyncio.gather(*(cache.get(4, 0, fetch) for _ in range(3)))
+        await asyncio.sleep(0.01)
+        first.cancel()  # its vehicle lost its session
+        got = await others
+        assert first.cancelled() and calls == [1] and all(g is got[0] for g in got)
+
+    asyncio.run(scenario())
+
+
 @pytest.mark.slow
 def test_a_host_given_another_vehicles_certificate_under_a_name_starts_none(tmp_path):
     import shutil

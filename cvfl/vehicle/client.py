@@ -178,12 +178,13 @@ def _model(chunks, num_parameters: int) -> np.ndarray:
 class VehicleSession:
     """A joined vehicle: its agent, its head service and the instructions it follows (on the event loop).
 
-    Training and evaluation run on the process's compute thread (``shared.compute``), one vehicle at a time.
+    Training and evaluation run on the process's compute thread (``shared.compute``), one vehicle at a time, on the
+    process's one model (``shared.take``).
     """
 
     def __init__(self, vehicle_id: int, config: Config, mec: rpc.MecStub, head: HeadService,
-                 num_parameters: int, tls: Tls | None = None, attack: tuple[str | None, float | None] = (None, None),
-                 shared: SharedData | None = None, config_key: str = "") -> None:
+                 num_parameters: int, tls: Tls | None, attack: tuple[str | None, float | None],
+                 shared: SharedData, config_key: str) -> None:
         self.vehicle_id = vehicle_id
         self.tls = tls
         self._heads: dict[tuple[str, int], grpc.aio.Channel] = {}  # (address, head id) → channel to its V2V service
@@ -195,14 +196,11 @@ class VehicleSession:
         self.time_scale = config.network.time_scale
         torch.set_num_threads(config.training.threads)
         self.algorithm = load_algorithm(config)  # its head tier is what this vehicle runs as cluster-head
-        self.shared = shared or SharedData()  # with the other vehicles of this process: data set, models fetched
-        task, self.agent = self.shared.take(
+        self.shared = shared  # with the other vehicles of this process: data set, model, models fetched, compute thread
+        _task, self.model, self.agent = shared.take(
             config, config_key, vehicle_id,
             lambda task, data: VehicleAgent(data, task, config.training, config.run.seed,
                                             attack_of(config, vehicle_id, *attack)))
-        self.model = task.build_model()
-        # torch loads its compiler stack when the first optimizer is built (~1 s): do it now, not in round 1
-        torch.optim.SGD(self.model.parameters(), lr=0.1)
 
     async def follow(self) -> bool:
         """Follow the server's instruction stream; return True at SHUTDOWN, False when the session was lost.

@@ -19,11 +19,13 @@ import asyncio
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Awaitable, Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, TypeVar
 
 import numpy as np
+import torch
 
 from cvfl.common.config import Config
 from cvfl.common.errors import CvflError
@@ -58,29 +60,41 @@ class ModelCache:
     """The global models of the current rounds, downloaded once for all the vehicles of this process.
 
     The first vehicle to need (round, version) fetches it over its own session; the
-    others wait for it and share the same read-only array. A failed fetch is not
-    cached: the next vehicle fetches for itself. Used on the process's event loop only.
+    others await that download and share the same read-only array, all woken at once
+    when it arrives. A failed fetch is not cached: the vehicle whose fetch it was hears
+    why, and the others ask again (the first of them fetches for the rest). Used on the
+    process's event loop only.
     """
 
     def __init__(self) -> None:
         self._models: dict[tuple[int, int], np.ndarray] = {}
-        self._fetching: dict[tuple[int, int], asyncio.Lock] = {}
+        self._fetching: dict[tuple[int, int], tuple[asyncio.Task, Callable]] = {}  # the download, whose fetch it is
 
     async def get(self, round_index: int, version: int, fetch: Callable[[], Awaitable[np.ndarray]]) -> np.ndarray:
         """Return model ``version`` of ``round_index``, awaiting ``fetch()`` unless a vehicle here already did."""
         key = (round_index, version)
-        if key in self._models:
-            return self._models[key]
-        async with self._fetching.setdefault(key, asyncio.Lock()):  # one vehicle downloads; the others wait for it
-            if key in self._models:
-                return self._models[key]
-            params = await fetch()
-            params.flags.writeable = False  # shared: a vehicle that wrote into it would change its neighbours'
-            # a slow vehicle may still train on the previous round's model: keep two rounds
-            self._models = {k: v for k, v in self._models.items() if k[0] >= round_index - 1}
-            self._fetching = {k: v for k, v in self._fetching.items() if k[0] >= round_index - 1}
-            self._models[key] = params
-            return params
+        while key not in self._models:
+            if key not in self._fetching:
+                self._fetching[key] = (asyncio.ensure_future(self._download(key, fetch)), fetch)
+            download, owner = self._fetching[key]
+            try:
+                # shielded: when the vehicle that started it is cancelled, the download goes on for the others
+                return await asyncio.shield(download)
+            except Exception:
+                if self._fetching.get(key, (None,))[0] is download:
+                    del self._fetching[key]
+                if owner is fetch:
+                    raise
+        return self._models[key]
+
+    async def _download(self, key: tuple[int, int], fetch: Callable[[], Awaitable[np.ndarray]]) -> np.ndarray:
+        params = await fetch()
+        params.flags.writeable = False  # shared: a vehicle that wrote into it would change its neighbours'
+        # a slow vehicle may still train on the previous round's model: keep two rounds
+        self._models = {k: v for k, v in self._models.items() if k[0] >= key[0] - 1}
+        self._models[key] = params
+        del self._fetching[key]
+        return params
 
 
 class Compute:
@@ -101,7 +115,7 @@ class Compute:
     def __init__(self) -> None:
         self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cvfl-compute")
         self._lock = threading.Lock()
-        self._queued: list[tuple[Callable[[], Any], asyncio.Future]] = []
+        self._queued: deque[tuple[Callable[[], Any], asyncio.Future]] = deque()
         self._working = False  # a drain of the queue is running on the compute thread
 
     async def run(self, work: Callable[[], T]) -> T:
@@ -123,7 +137,7 @@ class Compute:
                 if not self._queued:
                     self._working = False
                     break
-                work, result = self._queued.pop(0)
+                work, result = self._queued.popleft()
             held_since = time.monotonic() if not done else held_since  # when the held work began
             try:
                 done.append((result, work(), None))
@@ -147,11 +161,13 @@ def _settle(done: list[tuple[asyncio.Future, Any, BaseException | None]]) -> Non
 
 
 class SharedData:
-    """The task and the partition, loaded once for the ``expected`` vehicles of this process, and the models
-    they download (:class:`ModelCache`).
+    """The task, the partition and the model, loaded once for the ``expected`` vehicles of this process, and the
+    models they download (:class:`ModelCache`).
 
     Every vehicle takes its own samples; once all have, the data set itself is
-    dropped (a task with ``release``), as a single vehicle process does.
+    dropped (a task with ``release``), as a single vehicle process does. The vehicles
+    train and evaluate one at a time (:class:`Compute`), each loading the parameters it
+    needs first, so they share one model, as the vehicles of ``cvfl simulate`` do.
     """
 
     def __init__(self, expected: int = 1) -> None:
@@ -161,22 +177,27 @@ class SharedData:
         self._lock = threading.Lock()
         self._key: str | None = None
         self._task = None
+        self._model = None
         self._vehicles: tuple[VehicleData, ...] = ()
         self._taken: set[int] = set()
 
     def take(self, config: Config, key: str, vehicle_id: int, make: Callable):
-        """Return (task, ``make(task, data)``) for vehicle ``vehicle_id`` of the run whose resolved configuration
-        is ``key``; ``make`` copies the vehicle's samples out of the data set (it runs before the set is dropped)."""
+        """Return (task, model, ``make(task, data)``) for vehicle ``vehicle_id`` of the run whose resolved
+        configuration is ``key``; ``make`` copies the vehicle's samples out of the data set (it runs before the set is
+        dropped). The model is this process's one, used on the compute thread only."""
         with self._lock:
             if key != self._key:  # the first vehicle (or another run): load what the config names
                 self._task = load_task(config)
                 self._vehicles = make_population(config, self._task).vehicles
+                self._model = self._task.build_model()
+                # torch loads its compiler stack when the first optimizer is built (~1 s): now, not in round 1
+                torch.optim.SGD(self._model.parameters(), lr=0.1)
                 self._key, self._taken = key, set()
             made = make(self._task, self._vehicles[vehicle_id])
             self._taken.add(vehicle_id)
             if len(self._taken) >= self.expected and hasattr(self._task, "release"):
                 self._task.release()  # the agents hold their own samples; the whole data set need not stay in memory
-            return self._task, made
+            return self._task, self._model, made
 
 
 async def run_all(vehicles: Sequence[int], run_one: Callable[[int], Awaitable[None]]) -> dict[int, BaseException]:
