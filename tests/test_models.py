@@ -52,3 +52,16 @@ def test_a_read_only_parameter_vector_is_loaded_without_a_warning_and_never_alia
     with torch.no_grad():
         next(model.parameters()).add_(1.0)  # training the model leaves the shared vector as it was
     assert flat[0] == 0.0 and get_flat(model)[0] == 1.0
+
+
+def test_loading_parameters_is_an_in_place_change_autograd_sees_and_a_float64_model_is_loaded_too():
+    model = build_model("mlp", 10)
+    loss = model(torch.ones(2, 784)).sum()  # a graph of the old parameters
+    flat = np.full(get_flat(model).size, 0.5, dtype=np.float32)
+    set_flat(model, flat)
+    with pytest.raises(RuntimeError, match="modified by an inplace operation"):
+        loss.backward()  # its gradients would be of parameters the model no longer has
+    double = build_model("mlp", 10).double()
+    set_flat(double, flat.astype(np.float64))  # not float32 on the CPU: torch converts
+    assert next(double.parameters()).dtype == torch.float64
+    np.testing.assert_array_equal(get_flat(double), flat)

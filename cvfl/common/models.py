@@ -6,8 +6,6 @@ softmax before NLLLoss (MLP) or feeds logits to NLLLoss (CNN); neither is done h
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 import torch
 from torch import nn
@@ -71,28 +69,30 @@ def get_flat(model: nn.Module) -> np.ndarray:
 
 
 def set_flat(model: nn.Module, flat: np.ndarray) -> None:
-    """Load a flat float32 vector into the model's parameters in place."""
-    expected = sum(p.numel() for p in model.parameters())
+    """Load a flat float32 vector into the model's parameters in place.
+
+    The parameters are copies, never views of ``flat`` (which may be read-only: a model a
+    host's vehicles share), so training leaves ``flat`` as it was. A float32 parameter on
+    the CPU is written through numpy: a vehicle loads the model before each evaluation,
+    and a tensor per parameter would cost more than the copy itself.
+    """
+    params = list(model.parameters())
+    expected = sum(p.numel() for p in params)
     if flat.shape != (expected,):
         raise ValueError(f"parameter vector has shape {flat.shape}, the model needs ({expected},)")
-    source = _read_only_tensor(np.require(flat, np.float32, ["C"]))
-    offset = 0
+    source = np.asarray(flat, dtype=np.float32)
+    offset, written = 0, []
     with torch.no_grad():
-        for p in model.parameters():
-            # copy_, not vector_to_parameters: that one makes the parameters views of
-            # ``flat``, so training would silently overwrite the caller's array.
-            p.copy_(source[offset : offset + p.numel()].view_as(p))
+        for p in params:
+            part = source[offset : offset + p.numel()].reshape(p.shape)
             offset += p.numel()
-
-
-def _read_only_tensor(array: np.ndarray) -> torch.Tensor:
-    """Return a tensor viewing ``array``, which may be read-only (a model shared by a host's vehicles): it is only
-    read from, so it is not copied first."""
-    if array.flags.writeable:
-        return torch.from_numpy(array)
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", "The given NumPy array is not writable")
-        return torch.from_numpy(array)
+            if p.device.type == "cpu" and p.dtype == torch.float32 and p.is_contiguous():
+                p.detach().numpy()[...] = part  # the parameter's own memory
+                written.append(p)
+            else:  # another device or precision: torch converts
+                p.copy_(torch.tensor(part))
+    # as copy_ would: autograd then refuses a backward pass through a graph of the old values
+    torch.autograd.graph.increment_version(written)
 
 
 def serialized_size_bits(model: nn.Module) -> int:

@@ -62,39 +62,50 @@ class ModelCache:
     The first vehicle to need (round, version) fetches it over its own session; the
     others await that download and share the same read-only array, all woken at once
     when it arrives. A failed fetch is not cached: the vehicle whose fetch it was hears
-    why, and the others ask again (the first of them fetches for the rest). Used on the
-    process's event loop only.
+    why, and the others ask again (the first of them fetches for the rest). A download
+    goes on when the vehicle that started it is cancelled. Used on the process's event
+    loop only.
     """
 
     def __init__(self) -> None:
         self._models: dict[tuple[int, int], np.ndarray] = {}
-        self._fetching: dict[tuple[int, int], tuple[asyncio.Task, Callable]] = {}  # the download, whose fetch it is
+        self._fetching: dict[tuple[int, int], _Download] = {}
 
     async def get(self, round_index: int, version: int, fetch: Callable[[], Awaitable[np.ndarray]]) -> np.ndarray:
         """Return model ``version`` of ``round_index``, awaiting ``fetch()`` unless a vehicle here already did."""
         key = (round_index, version)
         while key not in self._models:
-            if key not in self._fetching:
-                self._fetching[key] = (asyncio.ensure_future(self._download(key, fetch)), fetch)
-            download, owner = self._fetching[key]
-            try:
-                # shielded: when the vehicle that started it is cancelled, the download goes on for the others
-                return await asyncio.shield(download)
-            except Exception:
-                if self._fetching.get(key, (None,))[0] is download:
-                    del self._fetching[key]
-                if owner is fetch:
-                    raise
+            download = self._fetching.get(key)
+            if download is None:
+                download = self._fetching[key] = _Download(fetch)
+                download.task = asyncio.ensure_future(self._download(key, download))
+            await download.done.wait()  # each waiter waits on its own: one cancelled leaves the download be
+            if download.failed is not None and (download.fetch is fetch or not isinstance(download.failed, Exception)):
+                raise download.failed  # our own fetch failed (or the loop is stopping): the caller hears why
         return self._models[key]
 
-    async def _download(self, key: tuple[int, int], fetch: Callable[[], Awaitable[np.ndarray]]) -> np.ndarray:
-        params = await fetch()
-        params.flags.writeable = False  # shared: a vehicle that wrote into it would change its neighbours'
-        # a slow vehicle may still train on the previous round's model: keep two rounds
-        self._models = {k: v for k, v in self._models.items() if k[0] >= key[0] - 1}
-        self._models[key] = params
-        del self._fetching[key]
-        return params
+    async def _download(self, key: tuple[int, int], download: _Download) -> None:
+        try:
+            params = await download.fetch()
+            params.flags.writeable = False  # shared: a vehicle that wrote into it would change its neighbours'
+            # a slow vehicle may still train on the previous round's model: keep two rounds
+            self._models = {k: v for k, v in self._models.items() if k[0] >= key[0] - 1}
+            self._models[key] = params
+        except BaseException as exc:  # noqa: BLE001 — handed to the vehicles that await the download
+            download.failed = exc
+        finally:
+            del self._fetching[key]
+            download.done.set()
+
+
+class _Download:
+    """A model download under way: whose fetch it is, and how it ended (``failed``) once ``done`` is set."""
+
+    def __init__(self, fetch: Callable[[], Awaitable[np.ndarray]]) -> None:
+        self.fetch = fetch
+        self.done = asyncio.Event()
+        self.failed: BaseException | None = None
+        self.task: asyncio.Task | None = None  # held here: the event loop keeps only a weak reference to it
 
 
 class Compute:
