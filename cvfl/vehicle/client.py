@@ -197,7 +197,7 @@ class VehicleSession:
         torch.set_num_threads(config.training.threads)
         self.algorithm = load_algorithm(config)  # its head tier is what this vehicle runs as cluster-head
         self.shared = shared  # with the other vehicles of this process: data set, model, models fetched, compute thread
-        _task, self.model, self.agent = shared.take(
+        self.model, self.agent = shared.take(
             config, config_key, vehicle_id,
             lambda task, data: VehicleAgent(data, task, config.training, config.run.seed,
                                             attack_of(config, vehicle_id, *attack)))

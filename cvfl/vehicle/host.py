@@ -193,7 +193,7 @@ class SharedData:
         self._taken: set[int] = set()
 
     def take(self, config: Config, key: str, vehicle_id: int, make: Callable):
-        """Return (task, model, ``make(task, data)``) for vehicle ``vehicle_id`` of the run whose resolved
+        """Return (model, ``make(task, data)``) for vehicle ``vehicle_id`` of the run whose resolved
         configuration is ``key``; ``make`` copies the vehicle's samples out of the data set (it runs before the set is
         dropped). The model is this process's one, used on the compute thread only."""
         with self._lock:
@@ -208,7 +208,7 @@ class SharedData:
             self._taken.add(vehicle_id)
             if len(self._taken) >= self.expected and hasattr(self._task, "release"):
                 self._task.release()  # the agents hold their own samples; the whole data set need not stay in memory
-            return self._task, self._model, made
+            return self._model, made
 
 
 async def run_all(vehicles: Sequence[int], run_one: Callable[[int], Awaitable[None]]) -> dict[int, BaseException]:
