@@ -6,7 +6,7 @@ PYTHON ?= python3
 
 install: .installed
 
-.installed: pyproject.toml scripts/install.sh
+.installed: pyproject.toml requirements/lock.txt requirements/torch.txt scripts/install.sh
 	PYTHON=$(PYTHON) ./scripts/install.sh
 	touch .installed
 

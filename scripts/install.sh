@@ -12,5 +12,7 @@ if [ ! -d /usr/share/datasets/fashion-mnist ] && command -v apt-get >/dev/null; 
   $SUDO apt-get install -y -qq dataset-fashion-mnist >/dev/null 2>&1 \
     || { $SUDO apt-get update -qq && $SUDO apt-get install -y -qq dataset-fashion-mnist; }
 fi
-"$PYTHON" -m pip install -q --disable-pip-version-check "torch==2.13.0"
-"$PYTHON" -m pip install -q --disable-pip-version-check -e ".[test,sumo,ray]"
+# Every package through the lock (requirements/lock.txt, refreshed by scripts/lock.sh):
+# the same versions on every machine, whatever the registries hold today.
+"$PYTHON" -m pip install -q --disable-pip-version-check -r requirements/torch.txt
+"$PYTHON" -m pip install -q --disable-pip-version-check -c requirements/lock.txt -e ".[test,sumo,ray]"
