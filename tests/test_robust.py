@@ -123,8 +123,9 @@ def test_flame_accepts_all_when_hdbscan_finds_only_noise(monkeypatch):
 def test_flame_noise_has_std_noise_times_clip_bound_and_is_reproducible():
     rng = np.random.default_rng(0)
     base = rng.normal(size=20_000)
-    updates = _ups([base * s for s in (1.0, 1.1, 1.2)])  # one direction, median norm 1.1 ‖base‖
-    bound = 1.1 * np.linalg.norm(base)
+    updates = _ups([base * s for s in (1.0, 1.1, 1.2)])  # one direction: a tie, all three kept
+    assert robust_aggregate("flame", updates).accepted == (0, 1, 2)
+    bound = 1.1 * np.linalg.norm(base)  # the median norm of the three
     params = RobustParams(noise=0.01)
     clean = robust_aggregate("flame", updates).update.delta
     noisy = robust_aggregate("flame", updates, params, np.random.default_rng(7)).update.delta
@@ -133,6 +134,36 @@ def test_flame_noise_has_std_noise_times_clip_bound_and_is_reproducible():
     np.testing.assert_array_equal(noisy, again)
     with pytest.raises(ValueError, match="needs an rng"):
         robust_aggregate("flame", updates, params)
+
+
+@settings(max_examples=40, deadline=None)
+@given(order=st.permutations(range(5)), seed=st.integers(0, 2**32 - 1),
+       wobble=st.sampled_from([0.0, 1e-12, 1e-9, 1e-6]), tied=st.integers(1, 5))
+def test_flame_keeps_or_drops_updates_of_one_direction_together_whatever_the_rounding(order, seed, wobble, tied):
+    # `tied` updates share one direction (scaled, each coordinate wobbled by a relative
+    # `wobble`); the rest are honest but spread; whichever HDBSCAN's rounding would pick,
+    # the tied ones are all in or all out
+    rng = np.random.default_rng(seed)
+    base = rng.normal(size=64)
+    rows = [base * (1.0 + 0.1 * k) * (1.0 + wobble * rng.standard_normal(64)) for k in range(tied)]
+    rows += [base + rng.normal(scale=0.8, size=64) for _ in range(5 - tied)]
+    updates = _ups([rows[i] for i in order])
+    accepted = set(robust_aggregate("flame", updates).accepted)
+    positions = {order.index(k) for k in range(tied)}
+    assert positions <= accepted or not positions & accepted
+    if tied >= 3:  # a tied majority is the cluster: all of it in
+        assert positions <= accepted
+
+
+def test_flame_on_equal_updates_keeps_all_and_zero_updates_tie_with_nothing():
+    same = _ups([[1.0, 2.0, 3.0]] * 4)
+    result = robust_aggregate("flame", same)
+    assert result.accepted == (0, 1, 2, 3)
+    np.testing.assert_allclose(result.update.delta, [1.0, 2.0, 3.0], rtol=1e-6)
+    # three honest of one direction and two free riders' zero updates: the zeros have no
+    # direction, so they neither tie with each other nor join the majority
+    mixed = _ups([[0.0, 0.0, 0.0], [1.0, 2.0, 3.0], [0.0, 0.0, 0.0], [2.0, 4.0, 6.0], [1.5, 3.0, 4.5]])
+    assert robust_aggregate("flame", mixed).accepted == (1, 3, 4)
 
 
 # --- shared contract ---------------------------------------------------------------------------

@@ -18,6 +18,9 @@ more suspicious):
   USENIX Security 2022): HDBSCAN on cosine distances keeps the majority cluster, whose
   members are clipped, averaged and noised; score = cosine distance to that cluster's
   medoid. It rejects by direction: a scaled copy of an honest update is kept and clipped.
+  Updates of one direction (cosine distance at most ``TIE_DISTANCE``) are a tie: kept or
+  rejected together, never split by rounding. A zero update has no direction and ties
+  with nothing, another zero update included.
 - ``anchored``: the inputs are judged against an anchor: a trusted update given as
   ``anchor`` (at the MEC: its own, trained on a small root set, as FLTrust's server
   update: Cao et al., "FLTrust: Byzantine-robust federated learning via trust
@@ -246,6 +249,11 @@ def _anchored(updates: Sequence[Update], deltas: np.ndarray, norms: np.ndarray, 
     return RobustResult(fedavg([updates[i] for i in accepted]), accepted, scores)
 
 
+# Cosine distances up to this are a tie (the same direction up to float64 rounding of
+# float32 updates): HDBSCAN may split tied points by rounding noise, FLAME does not.
+TIE_DISTANCE = 1e-9
+
+
 def _cosine_distances(deltas: np.ndarray, norms: np.ndarray) -> np.ndarray:
     """Return the (n, n) cosine distances in [0, 2]; a zero update is at distance 1 from all others."""
     unit = np.divide(deltas, norms[:, None], out=np.zeros_like(deltas), where=norms[:, None] > 0)
@@ -253,7 +261,9 @@ def _cosine_distances(deltas: np.ndarray, norms: np.ndarray) -> np.ndarray:
     zero = norms == 0
     distances[zero, :] = distances[:, zero] = 1.0
     np.fill_diagonal(distances, 0.0)
-    return (distances + distances.T) / 2  # exactly symmetric, as HDBSCAN expects
+    distances = (distances + distances.T) / 2  # exactly symmetric, as HDBSCAN expects
+    distances[distances <= TIE_DISTANCE] = 0.0  # a tie is an exact tie, whatever the rounding
+    return distances
 
 
 def _flame(updates: Sequence[Update], deltas: np.ndarray, norms: np.ndarray,
@@ -267,7 +277,11 @@ def _flame(updates: Sequence[Update], deltas: np.ndarray, norms: np.ndarray,
                      allow_single_cluster=True, copy=True).fit(distances).labels_
     if (labels >= 0).any():
         # min_cluster_size > n/2 leaves at most one cluster; bincount's argmax takes the largest anyway
-        majority = tuple(int(i) for i in np.flatnonzero(labels == np.bincount(labels[labels >= 0]).argmax()))
+        cluster = labels == np.bincount(labels[labels >= 0]).argmax()
+        # ties are HDBSCAN's to break by rounding: whatever is as close to a member as the
+        # members are to each other (TIE_DISTANCE) is in, so equal directions stand or fall together
+        cluster |= (distances[cluster] <= TIE_DISTANCE).any(axis=0)
+        majority = tuple(int(i) for i in np.flatnonzero(cluster))
     else:
         majority = tuple(range(n))  # all noise: no majority to trust over the rest
     members = np.asarray(majority)
