@@ -13,11 +13,12 @@ install: .installed
 demo: install
 	cvfl launch --vehicles 10 --rounds 5 --out runs/demo --force
 
+# -rs: why each skipped test was skipped; --durations=15: the slowest tests
 test: install
-	$(PYTHON) -m pytest
+	$(PYTHON) -m pytest -rs --durations=15
 
 test-fast: install
-	$(PYTHON) -m pytest -m "not slow"
+	$(PYTHON) -m pytest -rs -m "not slow"
 
 # docker/compose.yaml on this machine, offline (VEHICLES, ROUNDS: default 10, 5); outputs in runs/docker-demo
 docker-demo: install

@@ -4,7 +4,7 @@
 #   docker run --rm cvfl cvfl-server --help
 #
 # Layers from the least to the most often changed: the CPU build of PyTorch, then
-# cvfl's dependencies (read from pyproject.toml alone), then cvfl's sources; editing
+# cvfl's dependencies (read from pyproject.toml, pinned by the lock), then cvfl's sources; editing
 # the code rebuilds only the last layer. No data set is baked in: mount one
 # read-only at /data (compose.yaml does) and pass --data-dir /data.
 #
@@ -36,11 +36,13 @@ RUN if [ -n "$TORCH_INDEX" ]; then pip install --index-url "$TORCH_INDEX" "torch
 ENV PIP_CONSTRAINT=/etc/pip-constraints.txt
 
 WORKDIR /src
-# Dependencies from pyproject.toml only, so this layer survives source edits.
+# Dependencies from pyproject.toml only, at the lock's versions (requirements/lock.txt, as
+# the README's set-up installs them), so this layer survives source edits.
 COPY pyproject.toml ./
+COPY requirements/lock.txt requirements/
 RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" \
         > /tmp/requirements.txt \
-    && pip install -r /tmp/requirements.txt \
+    && pip install -r /tmp/requirements.txt -c requirements/lock.txt \
     && rm /tmp/requirements.txt
 
 COPY README.md ./

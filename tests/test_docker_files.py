@@ -477,8 +477,9 @@ def test_dockerfile_base_torch_then_dependencies_then_sources():
     install = _index(steps, lambda k, a: k == "RUN" and "pip install --no-deps ." in a, "RUN pip install --no-deps .")
     first_copy = _index(steps, lambda k, a: k == "COPY" and a.split()[0] != "${TORCH_WHEELS}/", "COPY")
     assert torch < first_copy <= copy_pyproject < dependencies < copy_sources < install
-    # the one file copied with pyproject.toml's layer is pyproject.toml: source edits keep the dependency layer
-    assert [a for k, a in steps[torch:dependencies] if k == "COPY"] == ["pyproject.toml ./"]
+    # the files copied with pyproject.toml's layer are it and the lock: source edits keep the dependency layer
+    assert [a for k, a in steps[torch:dependencies] if k == "COPY"] == ["pyproject.toml ./", "requirements/lock.txt requirements/"]
+    assert "-c requirements/lock.txt" in steps[dependencies][1]  # at the lock's versions, as the README's set-up
     # before torch, only the offline wheels' directory (docker/wheels: README.md alone unless one puts a wheel there)
     assert [a for k, a in steps[:torch] if k == "COPY"] == ["${TORCH_WHEELS}/ /tmp/torch-wheels/"]
     assert build_args()["TORCH_WHEELS"] == "docker/wheels"
