@@ -171,6 +171,13 @@ def print_key_values(title: str, values: dict, header: str = "measure", digits: 
 
 
 def print_summary(summary: dict, out: Path, title: str = "cvfl simulate") -> None:
+    """Print the run's summary; its detection rows only when the run (``out/config.toml``) has an attack or a defence."""
+    from cvfl.server.detection import SCORES, attacked, defended
+
+    stored = out / "config.toml"
+    config = load_config(stored) if stored.is_file() else None
+    if config is None or not (attacked(config) or defended(config)):
+        summary = {k: v for k, v in summary.items() if k not in (*SCORES, "suspects")}
     print_key_values(f"{title} — summary", summary, header="metric", digits=4)
     out_console.print(f"outputs in {out}/ (config.toml, metrics.jsonl, summary.json)")
 

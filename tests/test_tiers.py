@@ -183,11 +183,25 @@ def test_a_suspect_is_a_vehicle_judged_against_in_most_of_its_verdicts():
 
     round_ = {"uploads": [[0, [0, 1]], [4, [4, 5]]], "rejected_ids": [4], "head_rejected_ids": [2], "capped_ids": [9]}
     kept = {"uploads": [[0, [0, 1, 2]], [4, [4]]], "rejected_ids": [], "head_rejected_ids": [], "capped_ids": [9]}
-    # 4: rejected 3 of 4 times; 2: left out 3 of 4; 9: capped every round; 0, 1, 5: never against
+    # 4: rejected 3 of 4 times; 2: left out 3 of 4; 9: capped every round (a bound, no
+    # accusation); 0, 1, 5: never against
     history = [round_, round_, round_, kept]
-    assert suspects(history) == frozenset({2, 4, 9})
-    assert suspects(history, rate=0.8) == frozenset({9})
-    assert suspects(history[:1]) == frozenset({9})  # judged once is not enough to be named, capped is
+    assert suspects(history) == frozenset({2, 4})
+    assert suspects(history, rate=0.8) == frozenset()
+    assert suspects(history[:1]) == frozenset()  # judged once is not enough to be named
+
+
+def test_a_run_without_attackers_scores_no_attack_and_names_no_honest_vehicle_for_its_claims():
+    from cvfl.server.detection import NO_ATTACK, detection_scores
+
+    capped = {"uploads": [[0, [0, 1]], [3, [3]]], "rejected_ids": [], "head_rejected_ids": [], "capped_ids": [9]}
+    clean = detection_scores([capped] * 5, blobs_config())
+    assert clean == {"detection_precision": NO_ATTACK, "detection_recall": NO_ATTACK, "suspects": [],
+                     "suspect_precision": NO_ATTACK, "suspect_recall": NO_ATTACK}
+    attacked = detection_scores([capped] * 5, blobs_config("attack.vehicles='9'", "attack.kind=sample-inflation"))
+    # with an inflator, its capped claims are the verdicts that caught it; still no suspect by caps alone
+    assert attacked["detection_precision"] == 1.0 and attacked["detection_recall"] == 1.0
+    assert attacked["suspects"] == [] and attacked["suspect_precision"] is None and attacked["suspect_recall"] == 0.0
 
 
 def test_the_mec_judges_against_its_own_update_when_it_has_one():

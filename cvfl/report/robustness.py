@@ -257,7 +257,7 @@ def detection_stat(data: ExperimentData, defence: Defence, kind: str, fraction: 
     """Return a ``summary.json`` detection score of the cell over the seeds where it is defined, or None."""
     variant = defence.cells.get((kind, fraction))
     values = [_scores(r).get(score) for r in data.runs.get((variant, defence.algorithm), [])] if variant else []
-    values = [float(v) for v in values if v is not None]
+    values = [float(v) for v in values if isinstance(v, (int, float))]  # None, or a run with no attacker
     return (*mean_std(values), len(values)) if values else None
 
 

@@ -3,8 +3,11 @@
 The defences give *verdicts* each round: a rejection at the MEC (``rejected_ids``), at a
 cluster-head (``head_rejected_ids``) and a capped claim (``capped_ids``). Over a run they
 name *suspects*: the vehicles judged against in at least ``SUSPECT_RATE`` of the times
-they were judged. Both are scored against the attackers the seed drew
-(:func:`cvfl.common.attacks.run_attackers`); docs/robustness.md defines them.
+they were judged. A capped claim bounds a report, it accuses no one: it counts as a
+verdict where the attack is on claims (``sample-inflation``), but never names a suspect
+(an honest vehicle with many samples is capped every round). Both are scored against
+the attackers the seed drew (:func:`cvfl.common.attacks.run_attackers`); with none,
+there is nothing to score and the fields say ``NO_ATTACK``. docs/robustness.md defines them.
 """
 
 from __future__ import annotations
@@ -17,6 +20,11 @@ from cvfl.common.config import Config
 
 SUSPECT_RATE = 0.75
 """The share of its verdicts against it that makes a vehicle a suspect (decisions #81)."""
+
+NO_ATTACK = "no attack"
+"""A score's value in a run with no attacker: precision and recall of nothing."""
+
+SCORES = ("detection_precision", "detection_recall", "suspect_precision", "suspect_recall")
 
 
 def detection(history: Sequence[dict], attackers: frozenset[int], kind: str = "scale") -> dict:
@@ -73,25 +81,37 @@ def on_record(judged: Mapping[int, int], against: Mapping[int, int], rate: float
 
 
 def suspects(history: Sequence[dict], rate: float = SUSPECT_RATE) -> frozenset[int]:
-    """Return the vehicles the run's verdicts name: judged at least twice and against in ≥ ``rate`` of them,
-    or capped in ≥ ``rate`` of the rounds.
+    """Return the vehicles the run's verdicts name: judged at least twice and against in ≥ ``rate`` of them.
 
     A vehicle is judged as a sender (rejected or not by the MEC), and as a member its head
-    kept or left out; a member of an aggregate the MEC rejected is not judged by that.
+    kept or left out; a member of an aggregate the MEC rejected is not judged by that. A
+    capped claim is no verdict against its vehicle here (decisions #117).
     """
-    judged, against, capped = Counter(), Counter(), Counter()
+    judged, against = Counter(), Counter()
     for m in history:
         for k, bad in round_verdicts(m["uploads"], m.get("rejected_ids", ()), m.get("head_rejected_ids", ())):
             judged[k] += 1
             against[k] += bad
-        capped.update(m.get("capped_ids", ()))
-    return frozenset(on_record(judged, against, rate) | {k for k, n in capped.items() if n >= rate * len(history)})
+    return frozenset(on_record(judged, against, rate))
+
+
+def attacked(config: Config) -> bool:
+    """Return whether the run emulates any attacker (``attack.fraction`` or ``attack.vehicles``)."""
+    return bool(run_attackers(config))
+
+
+def defended(config: Config) -> bool:
+    """Return whether the run has a poisoning defence beyond the default claim bounds: a robust rule or quarantine."""
+    a = config.aggregation
+    return a.mec != "fedavg" or a.head != "fedavg" or a.quarantine_rounds > 0 or a.quarantine_rate > 0
 
 
 def detection_scores(history: Sequence[dict], config: Config) -> dict:
     """Return the run's detection fields of ``summary.json``: per verdict and per suspect (None: undefined)."""
     attackers = run_attackers(config)
     named = suspects(history)
+    if not attackers:
+        return {score: NO_ATTACK for score in SCORES} | {"suspects": sorted(named)}
     hits = len(named & attackers)
     return detection(history, attackers, config.attack.kind) | {
         "suspects": sorted(named),
