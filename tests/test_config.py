@@ -95,3 +95,25 @@ def test_a_config_from_the_wire_takes_local_overrides_before_validation(tmp_path
     with pytest.raises(ConfigError, match="does not exist"):
         loads_config(text)
     assert loads_config(text, ['run.data_dir=""']).run.data_dir == ""
+
+
+def test_a_clustering_round_beyond_the_run_is_warned_about_and_a_reachable_one_is_not():
+    from cvfl.common.config import config_warnings
+
+    (line,) = config_warnings(load_config(None, ["run.shift=true"], rounds=3))
+    assert "clustering.round = 25 is beyond run.rounds = 3" in line and "clustering.round=N" in line
+    assert config_warnings(load_config(None, ["run.shift=true", "clustering.round=3"], rounds=3)) == []
+    assert config_warnings(load_config(None, [], rounds=3)) == []  # no shift: no Step 5 asked for
+    assert config_warnings(load_config(None, ["run.shift=true", "run.algorithm=vanilla"], rounds=3)) == []
+    # a stall can start Step 5 before its round
+    assert config_warnings(load_config(None, ["run.shift=true", "clustering.stall_rounds=2"], rounds=3)) == []
+
+
+@pytest.mark.slow  # a CLI process
+def test_simulate_prints_the_warning_before_it_runs(tmp_path):
+    from tests.conftest import BLOBS, run_cli
+
+    args = [a for b in BLOBS for a in ("--set", b)]
+    result = run_cli("simulate", *args, "--shift", "--rounds", "2", "--vehicles", "12", "--out", str(tmp_path / "r"), "-q")
+    assert result.returncode == 0, result.stderr
+    assert result.stderr.startswith("warning: clustering.round = 25 is beyond run.rounds = 2")

@@ -9,7 +9,7 @@ from typing import Annotated, Optional
 import typer
 
 from cvfl.common.choices import ALGORITHMS, DATASETS, MODELS, SCENARIOS
-from cvfl.common.config import Config, load_config
+from cvfl.common.config import Config, config_warnings, load_config
 from cvfl.common.errors import CvflError
 
 Scenario = Annotated[Optional[str], typer.Option(help=f"World: {' | '.join(SCENARIOS)} (default: freeway).")]
@@ -84,7 +84,10 @@ def resolve(config: Optional[Path], overrides: Optional[list[str]], data_dir: Op
     if data_dir is not None:
         run_options["data_dir"] = str(data_dir)
     extra = [f"network.time_scale={time_scale}"] if time_scale is not None else []
-    return load_config(config, extra + (overrides or []), **run_options)
+    resolved = load_config(config, extra + (overrides or []), **run_options)
+    for line in config_warnings(resolved):
+        print(f"warning: {line}", file=sys.stderr)
+    return resolved
 
 
 def run_app(app: typer.Typer, prog: str) -> None:
