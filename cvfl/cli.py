@@ -7,12 +7,13 @@ from typing import Optional
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, Progress, TextColumn
 from rich.table import Table
 
 from cvfl.common import cli_options as opt
 from cvfl.common.config import DATASETS, load_config
 from cvfl.common.errors import CvflError
+from cvfl.run_progress import round_progress, run_label
 
 app = typer.Typer(
     help="Clustered vehicular federated learning: simulate, benchmark, fetch data.",
@@ -79,7 +80,7 @@ def simulate(
 
     if not cfg.run.task:
         locate_dataset(cfg.run.dataset, cfg.run.data_dir or None)  # fail before the progress bar starts
-    label = f"{cfg.run.algorithm} · {cfg.run.scenario} · {cfg.run.dataset}-{cfg.run.model}" + (" · shift" if cfg.run.shift else "")
+    label = run_label(cfg, f"{cfg.run.dataset}-{cfg.run.model}", *(["shift"] if cfg.run.shift else []))
     with _progress(quiet) as progress:
         bar = progress.add_task(label, total=cfg.run.rounds, acc="-", heads="-", part="-")
 
@@ -125,7 +126,7 @@ def launch(
     group = per_process_count(per_process, cfg.run.vehicles)
     if not cfg.run.task:
         locate_dataset(cfg.run.dataset, cfg.run.data_dir or None)
-    label = f"launch · {cfg.run.vehicles} vehicles · {cfg.run.algorithm} · {cfg.run.scenario}"
+    label = run_label(cfg, f"{cfg.run.vehicles} vehicles")
     with _progress(quiet) as progress:
         # the phases first: processes starting, vehicles joining; then the rounds
         bar = progress.add_task(f"starting {cfg.run.vehicles} vehicles", total=cfg.run.rounds, acc="-", heads="-",
@@ -149,15 +150,7 @@ def launch(
 
 
 def _progress(quiet: bool) -> Progress:
-    return Progress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("acc {task.fields[acc]}  heads {task.fields[heads]}  part. {task.fields[part]}"),
-        TimeElapsedColumn(),
-        console=console,
-        disable=quiet,
-    )
+    return round_progress(console, quiet)  # fits 80 columns: see cvfl.run_progress
 
 
 def print_key_values(title: str, values: dict, header: str = "measure", digits: int = 3) -> None:
@@ -242,17 +235,22 @@ def certs(
     def span(ids: list[int]) -> str:
         return f"vehicle-{ids[0]}" + (f"..{ids[-1]}" if len(ids) > 1 else "") + ".crt/.key"
 
-    if vehicles is not None:
-        pki.create(directory, vehicles, server_name or (), days)
-        print(f"wrote ca.crt/.key, server.crt/.key, {span(list(range(vehicles)))}, crl.pem to {directory}")
-    elif add is not None:
-        print(f"wrote {span(pki.add(directory, add, days))} to {directory} (same CA)")
-    else:
+    if revoke is not None:
         if missing := [i for i in revoke if not pki.vehicle_files(directory, i).cert.is_file()]:
             raise CvflError(f"no vehicle-{missing[0]}.crt in {directory}: nothing revoked")  # all or none
         for vehicle_id in revoke:
             pki.revoke(directory, vehicle_id)
         print(f"revoked {', '.join(f'vehicle-{i}' for i in revoke)} in {directory / 'crl.pem'}")
+        return
+    if vehicles is not None:
+        pki.create(directory, vehicles, server_name or (), days)
+        print(f"wrote ca.crt/.key, server.crt/.key, {span(list(range(vehicles)))}, crl.pem to {directory}")
+    else:
+        print(f"wrote {span(pki.add(directory, add, days))} to {directory} (same CA)")
+    if (tree := pki.exposed_to_git(directory)) is not None:
+        console.print(f"warning: {directory} is inside the git work tree {tree} and not ignored: `git add -A` would "
+                      f"commit its keys (ca.key issues every identity); add it to {tree / '.gitignore'}",
+                      markup=False, highlight=False, soft_wrap=True)
 
 
 @data_app.command("download")

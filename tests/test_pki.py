@@ -7,7 +7,9 @@ import ipaddress
 import os
 import shutil
 import stat
+import subprocess
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import grpc
 import pytest
@@ -352,3 +354,33 @@ def test_cli_help_names_the_identity_and_the_secret():
     result = run_cli("certs", "--help")
     assert result.returncode == 0
     assert "cvfl:vehicle:<i>" in result.stdout and "ca.key" in result.stdout
+
+
+@pytest.mark.slow  # runs git and the CLI
+def test_certs_warns_when_the_keys_would_be_committed_and_not_when_ignored(tmp_path):
+    from tests.conftest import run_cli
+
+    subprocess.run(["git", "init", "-q", str(tmp_path)], check=True)
+    exposed = run_cli("certs", "pki", "--vehicles", "1", cwd=tmp_path)
+    assert exposed.returncode == 0, exposed.stderr
+    assert "warning: pki is inside the git work tree" in exposed.stderr and "ca.key" in exposed.stderr
+    (tmp_path / ".gitignore").write_text("/ignored/\n")
+    quiet = run_cli("certs", "ignored", "--vehicles", "1", cwd=tmp_path)
+    assert quiet.returncode == 0 and "warning" not in quiet.stderr
+    added = run_cli("certs", "pki", "--add", "1", cwd=tmp_path)
+    assert "warning: pki is inside the git work tree" in added.stderr
+
+
+def test_the_readmes_pki_directory_is_ignored_by_this_repository():
+    from cvfl.common.pki import exposed_to_git
+
+    root = Path(__file__).resolve().parents[1]
+    if not (root / ".git").exists():
+        pytest.skip("not a git checkout")
+    (root / "pki").mkdir(exist_ok=True)
+    try:
+        assert exposed_to_git(root / "pki") is None
+        assert exposed_to_git(root / "cvfl") == root  # the check sees a tree that does not ignore
+    finally:
+        if not any((root / "pki").iterdir()):
+            (root / "pki").rmdir()

@@ -24,6 +24,7 @@ import ipaddress
 import os
 import re
 import secrets
+import subprocess
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -85,6 +86,22 @@ def create(directory, vehicles: int, server_names: Sequence[str] = (), days: int
     written.append(_write_crl(directory, ca, ca_key, {}, crl_number=1))
     written.append(_write(directory / "ca.key", _key_pem(ca_key), 0o600))
     return written
+
+
+def exposed_to_git(directory) -> Path | None:
+    """Return the git work tree that holds ``directory`` without ignoring its keys (``git add -A``
+    would commit ``ca.key``), or None: outside any work tree, ignored there, or no git installed."""
+    directory = Path(directory).resolve()
+    try:
+        top = subprocess.run(["git", "-C", str(directory), "rev-parse", "--show-toplevel"], capture_output=True,
+                             text=True, timeout=10)
+        if top.returncode != 0:
+            return None  # not in a work tree
+        ignored = subprocess.run(["git", "-C", str(directory), "check-ignore", "-q", "--no-index",
+                                  str(directory / "ca.key")], capture_output=True, timeout=10)
+    except (OSError, subprocess.TimeoutExpired):
+        return None  # no git here: nothing to commit the key with
+    return None if ignored.returncode == 0 else Path(top.stdout.strip())
 
 
 def add(directory, count: int, days: int = 3650) -> list[int]:
