@@ -12,8 +12,11 @@ from typing import Optional
 
 import typer
 from rich.console import Console
+from rich.measure import Measurement
+from rich.padding import Padding
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
+from rich.text import Text
 
 from cvfl.common.errors import CvflError
 
@@ -32,14 +35,23 @@ def list_experiments(
     """List the experiments: name, what of the paper it reproduces, configurations."""
     from cvfl.experiments import find_experiments
 
+    experiments = find_experiments(experiments_dir)
     table = Table(title="cvfl experiments", show_lines=False)
     table.add_column("name", no_wrap=True)
     table.add_column("reproduces", no_wrap=True)
     table.add_column("configurations", justify="right", no_wrap=True)
     table.add_column("title")
-    for experiment in find_experiments(experiments_dir):
+    for experiment in experiments:
         table.add_row(experiment.name, experiment.reproduces, str(experiment.n_configurations), experiment.title)
-    out_console.print(table)
+    if Measurement.get(out_console, out_console.options.update_width(10_000), table).maximum <= out_console.width:
+        out_console.print(table)
+    else:  # the table would wrap the titles a word a line (80 columns): two lines an experiment instead
+        out_console.print(Text("cvfl experiments", style="italic"))
+        for experiment in experiments:
+            n = experiment.n_configurations
+            out_console.print(Text.assemble((experiment.name, "bold"), f"  {experiment.reproduces} · "
+                                            f"{n} configuration{'' if n == 1 else 's'}"))
+            out_console.print(Padding(Text(experiment.title), (0, 0, 0, 2), expand=False))
     out_console.print("configurations = variants × algorithms, i.e. runs per seed. "
                       "Run one with `cvfl experiment run NAME --out DIR`, all with `cvfl experiment run all`.")
 
