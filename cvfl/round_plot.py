@@ -149,6 +149,10 @@ def draw_round(scene: Scene, x_m: np.ndarray, y_m: np.ndarray, metrics: dict, ti
     delivered = {int(c) for _, contributors in metrics["uploads"] for c in contributors}
     direct = sorted({int(sender) for sender, _ in metrics["uploads"]} - set(heads))
     busy = set(heads) | {m for m, _ in members} | set(direct)
+    named = busy | {h for _, h in members} | delivered
+    if named and not (min(named) >= 0 and max(named) < len(x)):  # metrics.jsonl is read back from disk
+        raise CvflError(f"the round's metrics name vehicle {max(named) if max(named) >= len(x) else min(named)}, "
+                        f"but the run has vehicles 0..{len(x) - 1}: metrics.jsonl and config.toml disagree")
     idle = [k for k in range(len(x)) if k not in busy]
     lost = sorted((set(heads) | {m for m, _ in members}) - delivered)
     if members:
@@ -176,7 +180,7 @@ def draw_round(scene: Scene, x_m: np.ndarray, y_m: np.ndarray, metrics: dict, ti
     ax.set_ylabel("y (m)" if abs(stretch - 1) < 0.01 else f"y (m), stretched ×{stretch:.0f} against x")
     ax.set_title(title, fontsize="medium")
     handles, labels = ax.get_legend_handles_labels()
-    if lanes is not None:  # the lanes' legend key a patch of road, not a hairline
+    if lanes is not None:  # the lanes' legend key: a patch of road, not a hairline
         handles[labels.index(scene.road_label)] = Patch(color=lanes.get_edgecolor()[0], label=scene.road_label)
     columns = max(1, min(len(labels), int(figure.get_size_inches()[0] // 2.7)))  # the longest labels fit
     figure.legend(handles, labels, loc="outside lower center", ncols=columns, fontsize="small", frameon=False)

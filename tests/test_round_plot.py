@@ -7,6 +7,7 @@ import pytest
 from matplotlib.collections import LineCollection, PathCollection
 
 from cvfl.common.config import dump_config
+from cvfl.common.errors import CvflError
 from cvfl.round_plot import _layout, plot_round, round_figure
 from tests.conftest import blobs_config
 
@@ -123,3 +124,9 @@ def test_plot_round_writes_a_wide_png(tmp_path):
 
     image = imread(plot_round(_run(tmp_path / "run"), 2, tmp_path / "round.png"))
     assert image.shape[1] / image.shape[0] > 2.5
+
+
+def test_metrics_naming_a_vehicle_the_run_lacks_are_a_clear_error(tmp_path):
+    run = _run(tmp_path / "run", vehicles=4)  # ROUND_2 names vehicles up to 5
+    with pytest.raises(CvflError, match="vehicle 5, but the run has vehicles 0..3"):
+        round_figure(run, 2)
