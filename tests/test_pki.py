@@ -371,16 +371,22 @@ def test_certs_warns_when_the_keys_would_be_committed_and_not_when_ignored(tmp_p
     assert "warning: pki is inside the git work tree" in added.stderr
 
 
-def test_the_readmes_pki_directory_is_ignored_by_this_repository():
+def test_the_readmes_pki_directories_are_ignored_by_this_repository():
+    import re
+
     from cvfl.common.pki import exposed_to_git
 
     root = Path(__file__).resolve().parents[1]
     if not (root / ".git").exists():
         pytest.skip("not a git checkout")
-    (root / "pki").mkdir(exist_ok=True)
-    try:
-        assert exposed_to_git(root / "pki") is None
-        assert exposed_to_git(root / "cvfl") == root  # the check sees a tree that does not ignore
-    finally:
-        if not any((root / "pki").iterdir()):
-            (root / "pki").rmdir()
+    named = set(re.findall(r"^cvfl certs ([\w.-]+)", (root / "README.md").read_text(), re.M))
+    assert "pki" in named, named
+    assert exposed_to_git(root / "cvfl") == root  # the check sees a tree that does not ignore
+    for name in sorted(named):
+        made = not (root / name).exists()
+        (root / name).mkdir(exist_ok=True)
+        try:
+            assert exposed_to_git(root / name) is None, f"{name}/ of the README is not in .gitignore"
+        finally:
+            if made:
+                (root / name).rmdir()

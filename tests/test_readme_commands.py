@@ -1,0 +1,90 @@
+"""The README's commands, as a new user runs them: in order, in one working directory.
+
+Every line of the README's ``sh`` blocks that starts a ``cvfl`` program runs, as written,
+except those :data:`LEFT_OUT` names with the reason (each is covered elsewhere). A
+``cvfl-server`` line starts in the background, with the ``cvfl-vehicle`` lines after it in
+its block; the block ends when all of them have exited.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PROGRAMS = ("cvfl", "cvfl-server", "cvfl-vehicle")
+
+#: what the test does not run, by the start of the command, and why
+LEFT_OUT = {
+    "cvfl data download": "needs the internet (tests/test_download.py checks it against a local mirror)",
+    "cvfl simulate --dataset mnist": "needs MNIST, downloaded above (tests/test_datasets.py reads local IDX files)",
+    "cvfl experiment run": "runs of the paper's figures, hours (tests/test_experiments.py runs small ones)",
+    "cvfl bench": "benchmarks, minutes each (their own tests run them small)",
+    "cvfl-vehicle --server mec.example.org": "a server by a name this machine does not have (tests/test_k8s.py)",
+}
+TIMEOUT_S = 900
+
+
+def readme_commands() -> list[list[str]]:
+    """Return the README's ``sh`` blocks as lists of commands: continuation lines joined, comments cut."""
+    blocks = re.findall(r"```sh\n(.*?)```", (ROOT / "README.md").read_text(), re.S)
+    commands = []
+    for block in blocks:
+        lines = []
+        for line in block.replace("\\\n", " ").splitlines():
+            words = shlex.split(line, comments=True)
+            if words and words[0] in PROGRAMS:
+                lines.append(shlex.join(words))
+        commands.append(lines)
+    return [block for block in commands if block]
+
+
+def left_out(command: str) -> str | None:
+    return next((why for start, why in LEFT_OUT.items() if command.startswith(start)), None)
+
+
+def test_the_readme_has_the_commands_this_test_expects():
+    commands = [c for block in readme_commands() for c in block]
+    assert any(c.startswith("cvfl-server ") for c in commands) and any(c.startswith("cvfl simulate") for c in commands)
+    for start in LEFT_OUT:  # an exclusion the README no longer needs goes
+        assert any(c.startswith(start) for c in commands), f"LEFT_OUT names {start!r}, which the README lacks"
+
+
+@pytest.mark.slow  # every example of the README, at its own size: minutes
+@pytest.mark.fmnist
+def test_the_readmes_commands_run_in_order_in_one_directory(tmp_path):
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
+           "HOME": str(tmp_path / "home")}
+    work = tmp_path / "work"
+    work.mkdir()
+    ran = []
+    for block in readme_commands():
+        background: list[tuple[str, subprocess.Popen]] = []
+        for command in block:
+            if left_out(command):
+                continue
+            ran.append(command)
+            if command.startswith(("cvfl-server", "cvfl-vehicle")):
+                background.append((command, subprocess.Popen(command, shell=True, cwd=work, env=env,
+                                                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                                             text=True)))
+                continue
+            result = subprocess.run(command, shell=True, cwd=work, env=env, capture_output=True, text=True,
+                                    timeout=TIMEOUT_S)
+            assert result.returncode == 0, f"{command}\n{result.stdout[-2000:]}\n{result.stderr[-2000:]}"
+        try:
+            for command, process in background:
+                output, _ = process.communicate(timeout=TIMEOUT_S)
+                assert process.returncode == 0, f"{command}\n{output[-3000:]}"
+        finally:
+            for _, process in background:
+                if process.poll() is None:
+                    process.kill()
+                    process.wait()
+    assert len(ran) >= 10, ran
