@@ -49,7 +49,9 @@ def run(
     attack: Optional[str] = typer.Option(
         None, help=f"Make this vehicle malicious whatever the config says: {' | '.join(ATTACKS)} (demos, tests)."),
     attack_scale: Optional[float] = typer.Option(None, help="The attack's s (default: the config's attack.scale)."),
-    log_level: str = typer.Option("WARNING", help="Python logging level."),
+    log_level: Optional[str] = typer.Option(
+        None, help="Python logging level (default: WARNING, and INFO for the lines saying that a vehicle joined, "
+                   "what it did in each round and that it finished)."),
 ) -> None:
     """Join the server, then follow its instructions until it shuts the run down.
 
@@ -57,7 +59,12 @@ def run(
     vehicle-I.* from --tls-dir; 'auto' takes the only vehicle certificate there, or,
     among several, the lowest that no running vehicle holds (compose replicas).
     """
-    logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(name)s %(message)s", stream=sys.stderr)
+    logging.basicConfig(level=(log_level or "WARNING").upper(), format="%(asctime)s %(name)s %(message)s",
+                        stream=sys.stderr)
+    if log_level is None:  # started by hand: say what the vehicles do, without the rest of INFO
+        from cvfl.vehicle.round_log import log as round_log
+
+        round_log.setLevel(logging.INFO)
     host, _, port = server.rpartition(":")
     if not host or not port.isdigit():
         raise CvflError(f"--server needs HOST:PORT, got {server!r}")
@@ -109,6 +116,7 @@ def _run_host(vehicle_ids: str, tls_options: tuple, common: dict) -> None:
     from cvfl.common.memory import memory_line
     from cvfl.vehicle.client import VehicleProcess
     from cvfl.vehicle.host import SharedData, parse_vehicle_ids, run_all
+    from cvfl.vehicle.round_log import RoundLog
 
     ids = parse_vehicle_ids(vehicle_ids)
     if not common["v2v_listen"].endswith(":0"):
@@ -126,9 +134,12 @@ def _run_host(vehicle_ids: str, tls_options: tuple, common: dict) -> None:
                             f"its id is the one its certificate names")
     ensure_open_files(4 * len(ids) + 64, f"{len(ids)} vehicles")  # each: its MEC session, V2V port and links
     shared = SharedData(expected=len(ids))
-    processes = {k: VehicleProcess(vehicle_id=k, tls=tls[k], shared=shared, report_memory=False, **common) for k in ids}
+    round_log = RoundLog(len(ids), f"vehicles {vehicle_ids}")  # a line per round for them all, unless they are few
+    processes = {k: VehicleProcess(vehicle_id=k, tls=tls[k], shared=shared, report_memory=False, round_log=round_log,
+                                   **common) for k in ids}
     signal.signal(signal.SIGHUP, lambda *_: [p.reload_revocations() for p in processes.values()])
     failures = aio.run(run_all(ids, lambda k: processes[k].serve()))  # every vehicle a coroutine on one loop
+    round_log.close()
     logging.getLogger("cvfl.vehicle").info(memory_line(f"vehicles {vehicle_ids}"))
     details = {k: f"{e.code().name} {e.details()}" if isinstance(e, grpc.RpcError) else str(e) for k, e in failures.items()}
     for k in sorted(details):

@@ -34,11 +34,14 @@ from cvfl.v1 import cvfl_pb2_grpc as rpc
 from cvfl.vehicle.agent import VehicleAgent
 from cvfl.vehicle.allowed import check_code
 from cvfl.vehicle.host import SharedData
+from cvfl.vehicle.round_log import RoundLog, RoundPart, refusal
 from cvfl.vehicle.v2v import HeadService
 
 log = logging.getLogger("cvfl.vehicle")
 # refusals that say "not now" rather than "no": the call is repeated within its budget
 _BUSY_OR_AWAY = frozenset({grpc.StatusCode.RESOURCE_EXHAUSTED, grpc.StatusCode.UNAVAILABLE})
+# refusals that say "too late": the channel's verdict on an update, told in the round's line, not a warning
+_TOO_LATE = frozenset({grpc.StatusCode.DEADLINE_EXCEEDED, grpc.StatusCode.FAILED_PRECONDITION})
 
 
 TRANSIENT = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED, grpc.StatusCode.RESOURCE_EXHAUSTED,
@@ -60,14 +63,15 @@ class VehicleProcess:
     ``grpc.aio`` calls, so waiting for the server costs no thread. With ``tls`` both tiers
     are mutual TLS and ``vehicle_id`` must be the id its certificate names (−1: that id).
     ``allow_tasks`` / ``allow_algorithms`` are the plug-ins this vehicle agrees to run when
-    the server's configuration names them.
+    the server's configuration names them. ``round_log`` tells the operator what the vehicle does
+    (shared by the vehicles of a host).
     """
 
     def __init__(self, server: str, vehicle_id: int, v2v_listen: str, v2v_advertise: str | None = None,
                  data_dir: str | None = None, join_timeout_s: float = 300.0, tls: Tls | None = None,
                  allow_tasks: Sequence[str] = (), allow_algorithms: Sequence[str] = (),
                  attack: tuple[str | None, float | None] = (None, None), shared: SharedData | None = None,
-                 report_memory: bool = True) -> None:
+                 report_memory: bool = True, round_log: RoundLog | None = None) -> None:
         self.server_address = server
         self.vehicle_id = vehicle_id
         self.v2v_listen = v2v_listen
@@ -80,6 +84,7 @@ class VehicleProcess:
         self.shared = shared or SharedData()  # the data set and the compute thread, with the other vehicles here
         self.report_memory = report_memory  # a host reports its memory once, not per vehicle
         self.head_gate: Gate | None = None
+        self.round_log = round_log or RoundLog()
 
     def run(self) -> None:
         """Serve until the server says SHUTDOWN, or raise CvflError when it is gone for good (from any thread)."""
@@ -117,8 +122,9 @@ class VehicleProcess:
             await v2v.start()
             # loading the data set and building the model take seconds: on the compute thread, not the loop
             session = await self.shared.compute.run(lambda: VehicleSession(
-                vehicle_id, config, mec, head, num_parameters, self.tls, self.attack, self.shared, reply.config_toml))
-            log.info("vehicle %d joined, V2V at %s, %d samples", vehicle_id, address, session.agent.num_samples)
+                vehicle_id, config, mec, head, num_parameters, self.tls, self.attack, self.shared, reply.config_toml,
+                self.round_log))
+            self.round_log.joined(vehicle_id, self.server_address, address, session.agent.num_samples)
             while not await session.follow():
                 log.warning("vehicle %d: lost the server %s; rejoining for up to %.0f s", vehicle_id,
                             self.server_address, config.network.reconnect_s)
@@ -130,6 +136,7 @@ class VehicleProcess:
                 log.warning("vehicle %d rejoined the run", vehicle_id)
         finally:
             if session is not None:
+                self.round_log.finished(session.vehicle_id)
                 await session.close()
             await v2v.stop(grace=1.0)
             await channel.close()
@@ -184,8 +191,10 @@ class VehicleSession:
 
     def __init__(self, vehicle_id: int, config: Config, mec: rpc.MecStub, head: HeadService,
                  num_parameters: int, tls: Tls | None, attack: tuple[str | None, float | None],
-                 shared: SharedData, config_key: str) -> None:
+                 shared: SharedData, config_key: str, round_log: RoundLog | None = None) -> None:
         self.vehicle_id = vehicle_id
+        self.round_log = round_log or RoundLog()
+        self.rounds = config.run.rounds  # Step 1 of round rounds + 1 is the final evaluation, not a round
         self.tls = tls
         self._heads: dict[tuple[str, int], grpc.aio.Channel] = {}  # (address, head id) → channel to its V2V service
         self._stream: grpc.aio.StreamStreamCall | None = None  # the session: instructions in, feedback out
@@ -218,9 +227,11 @@ class VehicleSession:
                     return True
                 try:
                     if instruction.kind == pb.Instruction.EVALUATE:
+                        if instruction.round <= self.rounds:
+                            self.round_log.evaluated(self.vehicle_id, instruction.round)
                         await self._evaluate(instruction)
                     elif instruction.kind == pb.Instruction.TRAIN:
-                        await self._train(instruction)
+                        await self._take_part(instruction)
                 except grpc.RpcError as exc:  # this round's part failed; the stream says whether the server is gone
                     log.warning("vehicle %d: round %d skipped: %s %s", self.vehicle_id, instruction.round,
                                 exc.code().name, exc.details())
@@ -287,7 +298,21 @@ class VehicleSession:
         if self.time_scale > 0 and np.isfinite(emulated_s):
             await asyncio.sleep(max(0.0, start + self.time_scale * emulated_s - time.monotonic()))
 
-    async def _train(self, instruction: pb.Instruction) -> None:
+    async def _take_part(self, instruction: pb.Instruction) -> None:
+        """Train as planned and upload, and tell the round log what became of the update, whatever happens."""
+        plan = instruction.plan
+        part = RoundPart(instruction.round, plan.role, plan.head_id, len(plan.members))
+        self.round_log.began(self.vehicle_id, part.round_index)
+        try:
+            part.lost = await self._train(instruction, part)
+        except BaseException as exc:
+            part.lost = refusal(exc)
+            raise
+        finally:
+            self.round_log.took_part(self.vehicle_id, part)
+
+    async def _train(self, instruction: pb.Instruction, part: RoundPart) -> str | None:
+        """Train as planned and upload; return why the receiver did not take the update (None: it did)."""
         start = time.monotonic()
         plan, round_index = instruction.plan, instruction.round
         self.head.begin(round_index, plan)  # before training: members may be quicker than us
@@ -298,9 +323,8 @@ class VehicleSession:
                                  model_version=plan.model_version, num_samples=update.num_samples, train_loss=loss)
         if plan.role == "member":
             await self._wait_emulated(start, plan.arrival_s)
-            await self._call(self._head_stub(plan.head_address, plan.head_id).Submit,
-                             lambda: update_chunks(header, update.delta), budget_s=plan.member_wait_s)
-            return
+            return await self._call(self._head_stub(plan.head_address, plan.head_id).Submit,
+                                    lambda: update_chunks(header, update.delta), budget_s=plan.member_wait_s)
         if plan.role == "head":
             collect_wait_s = max(0.0, start + self.time_scale * plan.collect_deadline_s - time.monotonic())
             accepted, losses = await self.head.collect(collect_wait_s + plan.member_wait_s)
@@ -310,6 +334,7 @@ class VehicleSession:
             cluster = await self.shared.compute.run(lambda: aggregate_cluster(
                 self.algorithm, [reweighted(update, plan.weight)] + [reweighted(accepted[m], weight[m]) for m in members]))
             kept, left_out = cluster.split(members)
+            part.aggregated = len(kept)
             # the header states the claims (the MEC checks them); the aggregate weighs the bounded ones
             header.num_samples = update.num_samples + sum(accepted[m].num_samples for m in kept)
             update = cluster.update
@@ -320,7 +345,7 @@ class VehicleSession:
         else:
             header.contributors.append(self.vehicle_id)
         await self._wait_emulated(start, plan.arrival_s)
-        await self._call(self.mec.Upload, lambda: update_chunks(header, update.delta))
+        return await self._call(self.mec.Upload, lambda: update_chunks(header, update.delta))
 
     def _head_stub(self, address: str, head_id: int) -> rpc.V2VStub:
         """Return a stub of head ``head_id``'s V2V service at ``address``; its channel is kept for later rounds.
@@ -339,16 +364,17 @@ class VehicleSession:
             await channel.close()
         self._heads.clear()
 
-    async def _call(self, method, make_request: Callable, budget_s: float | None = None) -> None:
-        """Send ``make_request()``, and log (not raise) a refusal: a late update is the channel's verdict, not a crash.
+    async def _call(self, method, make_request: Callable, budget_s: float | None = None) -> str | None:
+        """Send ``make_request()``; return the receiver's refusal (None: it took it), not raise it: a late update is
+        the channel's verdict, not a crash. Refusals other than "too late" are also logged as warnings.
 
         A receiver too busy to take the call (RESOURCE_EXHAUSTED) or out of reach for a moment (UNAVAILABLE: a
         connection that is still being made or that broke mid-stream) is asked again, with a fresh request, until
         ``budget_s`` (default: the round's grace) has passed. A receiver that already holds the update answers the
-        repeat ALREADY_EXISTS, so a retry never counts twice.
+        repeat ALREADY_EXISTS, so a retry never counts twice (and the update counts as taken).
         """
         deadline = time.monotonic() + (self.grace_s if budget_s is None else budget_s)
-        pause_s = 0.2
+        pause_s, repeated = 0.2, False
         while True:
             try:
                 reply = await method(make_request(), timeout=max(deadline - time.monotonic(), 0.1), wait_for_ready=True)
@@ -356,9 +382,13 @@ class VehicleSession:
             except grpc.RpcError as exc:
                 if exc.code() in _BUSY_OR_AWAY and time.monotonic() + pause_s < deadline:
                     await asyncio.sleep(pause_s)
-                    pause_s = min(2 * pause_s, 2.0)
+                    pause_s, repeated = min(2 * pause_s, 2.0), True
                     continue
-                log.warning("vehicle %d: %s refused: %s %s", self.vehicle_id, getattr(method, "_method", "call"),
-                            exc.code().name, exc.details())
-                return
+                if repeated and exc.code() == grpc.StatusCode.ALREADY_EXISTS:
+                    return None  # an earlier attempt arrived
+                if exc.code() not in _TOO_LATE:
+                    log.warning("vehicle %d: %s refused: %s %s", self.vehicle_id, getattr(method, "_method", "call"),
+                                exc.code().name, exc.details())
+                return refusal(exc)
         check_reply(reply.protocol_version, "the receiver")
+        return None
