@@ -98,7 +98,7 @@ def test_a_config_from_the_wire_takes_local_overrides_before_validation(tmp_path
 
 
 def test_a_clustering_round_beyond_the_run_is_warned_about_and_a_reachable_one_is_not():
-    from cvfl.common.config import config_warnings
+    from cvfl.common.config_warnings import config_warnings
 
     (line,) = config_warnings(load_config(None, ["run.shift=true"], rounds=3))
     assert "clustering.round = 25 is beyond run.rounds = 3" in line and "clustering.round=N" in line

@@ -9,7 +9,8 @@ from typing import Annotated, Optional
 import typer
 
 from cvfl.common.choices import ALGORITHMS, DATASETS, MODELS, SCENARIOS
-from cvfl.common.config import Config, config_warnings, load_config
+from cvfl.common.config import Config, load_config
+from cvfl.common.config_warnings import config_warnings
 from cvfl.common.errors import CvflError
 
 Scenario = Annotated[Optional[str], typer.Option(help=f"World: {' | '.join(SCENARIOS)} (default: freeway).")]
