@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import errno
-import fcntl
 import json
 from pathlib import Path
 
 from cvfl.common.config import load_config
 from cvfl.common.errors import CvflError
 from cvfl.server.checkpoint import load_checkpoint
+from cvfl.server.outputs import lock_holder
 
 
 def run_status(directory: str | Path) -> dict:
@@ -20,13 +19,13 @@ def run_status(directory: str | Path) -> dict:
     config = load_config(out / "config.toml")
     rounds = _whole_lines(out / "metrics.jsonl")
     checkpoint = load_checkpoint(out)
-    holder = _lock_holder(out / ".lock")
+    holder = lock_holder(out)
     if holder is not None:
         state = f"running (pid {holder})"
     elif (out / "summary.json").is_file() and len(rounds) == config.run.rounds:
         state = "finished"
     elif checkpoint is not None:
-        state = f"stopped after round {checkpoint.round_index}: `--resume` continues it"
+        state = f"stopped after round {checkpoint.round_index}: `--out {out} --resume` (no other options) continues it"
     else:
         state = "stopped before its first round"
     last = rounds[-1] if rounds else {}
@@ -52,16 +51,3 @@ def _whole_lines(path: Path) -> list[dict]:
             break  # a line cut by a crash
     return rows
 
-
-def _lock_holder(path: Path) -> str | None:
-    """Return the pid written in a lock file some process holds, or None if nobody holds it."""
-    if not path.is_file():
-        return None
-    with open(path) as handle:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_SH | fcntl.LOCK_NB)
-        except OSError as exc:
-            if exc.errno in (errno.EAGAIN, errno.EACCES):
-                return handle.read().strip() or "unknown"
-            raise
-        return None

@@ -38,7 +38,8 @@ def test_status_of_a_stopped_run_says_it_resumes(tmp_path):
     with open(out / "metrics.jsonl", "a") as metrics:
         metrics.write('{"round": 3, "te')
     status = run_status(out)
-    assert status["rounds"] == "2 of 4" and status["state"] == "stopped after round 2: `--resume` continues it"
+    assert status["rounds"] == "2 of 4"
+    assert status["state"] == f"stopped after round 2: `--out {out} --resume` (no other options) continues it"
 
 
 def test_status_of_a_live_run_names_its_pid(finished):

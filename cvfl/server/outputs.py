@@ -4,50 +4,217 @@
 ``metrics.jsonl`` is one write, flushed and synced; a resumed run first cuts
 ``metrics.jsonl`` back to the checkpointed rounds (a crash may have left a
 truncated or an extra line). An ``.lock`` file, locked with ``flock`` while the
-run writes, keeps a second server or simulation out and names the holder.
+run writes, keeps a second server or simulation out and names the holder; the
+lock is taken before anything in the directory is changed, and ``cvfl launch``
+takes it before its server starts and hands it over (``--lock-fd``).
+:func:`check_outputs` refuses what a run could not do, changing nothing, before
+its start-up; :meth:`RunOutputs.open` checks again under the lock.
 """
 
 from __future__ import annotations
 
 import errno
 import fcntl
+import itertools
 import json
 import os
 import tempfile
+import threading
+import time
+from datetime import datetime
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
-from cvfl.common.config import Config, load_config
+from cvfl.common.config import Config, dumps_config, load_config, to_dict
 from cvfl.common.errors import CvflError
-from cvfl.server.checkpoint import CHECKPOINT, Checkpoint, load_checkpoint, save_checkpoint
+
+if TYPE_CHECKING:
+    from cvfl.server.checkpoint import Checkpoint
 
 Mode = Literal["new", "resume", "force"]
+CHECKPOINT = "checkpoint.npz"  # cvfl.server.checkpoint's file, named here: checking a directory needs no torch
 OUTPUTS = ("metrics.jsonl", "summary.json", CHECKPOINT)  # what marks a directory as holding a run
+LOCK = ".lock"
+LATEST = "latest"  # runs/latest: a link to the newest run made without --out
+_LOCK_RETRY_S = 0.2  # another process's probe (cvfl status, check_outputs) holds a shared lock for microseconds
+
+
+def check_outputs(directory: str | Path, mode: Mode, config: Config | None = None, command: str = "cvfl simulate",
+                  held: bool = False) -> None:
+    """Return None if a run in ``mode`` may take ``directory``; else raise the one-line CvflError it would get.
+
+    Changes nothing: run before the start-up (torch, the data set), it refuses at once, and
+    :meth:`RunOutputs.open` checks again under the lock. ``config`` is the one a resumed run is
+    given; ``command`` the program the remedy names; ``held``: the caller holds the lock itself.
+    """
+    directory = Path(directory)
+    if not held and (holder := lock_holder(directory)) is not None:
+        raise _in_use(directory, holder)
+    present = [name for name in OUTPUTS if (directory / name).exists()]
+    if mode == "new" and present:
+        raise CvflError(f"{directory} already holds a run ({', '.join(present)}): "
+                        f"--resume continues it, --force starts over")
+    if mode == "resume":
+        if not (directory / CHECKPOINT).is_file():
+            raise CvflError(f"nothing to resume in {directory}: no {CHECKPOINT} (start it without --resume)")
+        stored = directory / "config.toml"
+        if config is not None and stored.is_file():
+            if differences := config_differences(load_config(stored), config, stored):
+                shown = "; ".join(differences[:4]) + (f"; {len(differences) - 4} more" if len(differences) > 4 else "")
+                raise CvflError(f"--resume needs the run's own configuration: {shown}; "
+                                f"`{command} --out {directory} --resume` with no other options continues it")
+
+
+def config_differences(stored: Config, given: Config, where: str | Path) -> list[str]:
+    """Return ``section.key: STORED in WHERE, GIVEN given`` for every key whose value differs, in config order."""
+    ours, theirs = to_dict(stored), to_dict(given)
+    return [f"{section}.{key}: {_shown(ours[section][key])} in {where}, {_shown(value)} given"
+            for section, keys in theirs.items() for key, value in keys.items() if ours[section][key] != value]
+
+
+def _shown(value) -> str:
+    return json.dumps(value, default=str)
+
+
+def _in_use(directory: Path, holder: str) -> CvflError:
+    return CvflError(f"the output directory {directory} is in use by another cvfl run (pid {holder})")
+
+
+def lock_holder(directory: str | Path) -> str | None:
+    """Return the pid written in ``directory``'s lock while some process holds it, else None; creates nothing."""
+    try:
+        handle = open(Path(directory) / LOCK)
+    except FileNotFoundError:
+        return None
+    with handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except OSError as exc:
+            if exc.errno in (errno.EAGAIN, errno.EACCES):
+                return handle.read().strip() or "unknown"
+            raise
+        return None  # closing the handle drops the shared lock at once
+
+
+def take_directory(directory: str | Path, lock_fd: int | None = None) -> int:
+    """Return a descriptor of ``directory``'s lock, held by this process; the directory made and checked writable.
+
+    ``lock_fd``: the lock's descriptor as inherited from the process that took it (``cvfl launch`` for its
+    server); it must be this directory's lock, and is returned (still held) if it is.
+    """
+    directory = Path(directory)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        probe = tempfile.NamedTemporaryFile(dir=directory, prefix=".write-test-")
+        probe.close()
+    except OSError as exc:
+        raise CvflError(f"cannot write to the output directory {directory}: {exc.strerror or exc}") from None
+    path = directory / LOCK
+    deadline = time.monotonic() + _LOCK_RETRY_S
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644) if lock_fd is None else lock_fd
+        if not _is_file(fd, path) and lock_fd is not None:
+            raise CvflError(f"--lock-fd {lock_fd} is not the lock of {directory} ({path})")
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            busy = exc.errno in (errno.EAGAIN, errno.EACCES)
+            if busy and time.monotonic() < deadline:
+                if lock_fd is None:
+                    os.close(fd)
+                time.sleep(0.02)  # a probe's shared lock is gone in microseconds; a run's is not
+                continue
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            if not busy:
+                raise
+            raise _in_use(directory, holder) from None
+        if _is_file(fd, path):
+            break
+        os.close(fd)  # the lock file was replaced between open and flock: lock the one the path names now
+        if lock_fd is not None:
+            raise CvflError(f"the lock of {directory} was replaced while --lock-fd {lock_fd} held it")
+    pid = f"{os.getpid()}\n".encode()
+    os.pwrite(fd, pid, 0)  # the pid first, then the cut: a reader never finds the file empty
+    os.ftruncate(fd, len(pid))
+    return fd
+
+
+def _is_file(fd: int, path: Path) -> bool:
+    """Return whether descriptor ``fd`` is the file ``path`` names now."""
+    try:
+        opened, named = os.fstat(fd), os.stat(path)
+    except OSError:
+        return False
+    return (opened.st_dev, opened.st_ino) == (named.st_dev, named.st_ino)
+
+
+def new_run_directory(root: str | Path, command: str, stamp: str | None = None) -> Path:
+    """Return a directory made for a new run, ``root/COMMAND-STAMP`` (``-2``, ``-3``, … when taken); STAMP: now."""
+    root = Path(root)
+    stamp = stamp or datetime.now().strftime("%Y%m%d-%H%M%S")
+    root.mkdir(parents=True, exist_ok=True)
+    for n in itertools.count(1):
+        path = root / (f"{command}-{stamp}" + (f"-{n}" if n > 1 else ""))
+        try:
+            path.mkdir()  # exclusive: two runs started in the same second get two directories
+        except FileExistsError:
+            continue
+        return path
+
+
+def link_latest(root: str | Path, run: str | Path) -> str | None:
+    """Point ``root/latest`` at ``run`` (a relative link, replaced atomically); return None, or a note if not done.
+
+    A ``root/latest`` that is no link (an older cvfl's run directory) is left as it is.
+    """
+    latest = Path(root) / LATEST
+    if latest.exists() and not latest.is_symlink():
+        return f"{latest} is an older cvfl's run directory, not a link: left as it is"
+    temporary = latest.with_name(f".{LATEST}-{os.getpid()}-{threading.get_ident()}")
+    temporary.unlink(missing_ok=True)
+    os.symlink(os.path.relpath(run, latest.parent), temporary)
+    try:
+        os.replace(temporary, latest)
+    except OSError as exc:  # made a directory since
+        temporary.unlink(missing_ok=True)
+        return f"{latest} not linked to it: {exc.strerror or exc}"
+    return None
+
+
+def latest_run(root: str | Path) -> Path:
+    """Return the run ``root/latest`` names (a link resolved), for ``--resume`` without ``--out``."""
+    latest = Path(root) / LATEST
+    if latest.is_symlink():
+        run = Path(os.path.normpath(latest.parent / os.readlink(latest)))
+        if not run.is_dir():
+            raise CvflError(f"nothing to resume: {latest} links to {run}, which is gone (give the run: --out RUN)")
+        return run
+    if latest.is_dir():
+        return latest
+    raise CvflError(f"nothing to resume: no {latest} (give the run's directory: --resume --out RUN)")
 
 
 class RunOutputs:
     """The output directory of one run, locked from :meth:`open` until :meth:`close`."""
 
-    def __init__(self, directory: str | Path, mode: Mode = "new", config: Config | None = None) -> None:
+    def __init__(self, directory: str | Path, mode: Mode = "new", config: Config | None = None,
+                 command: str = "cvfl simulate", lock_fd: int | None = None) -> None:
         if mode not in ("new", "resume", "force"):
             raise ValueError(f"mode must be new, resume or force, got {mode!r}")
         self.directory = Path(directory)
         self.mode = mode
         self.config = config  # a resumed run must be given its own configuration
-        self._lock_file = None
+        self.command = command  # the program a refusal's remedy names
+        self.lock_fd = lock_fd  # the lock, already taken by a parent process (cvfl launch)
+        self._lock: int | None = None
         self._metrics = None
         self.checkpoint: Checkpoint | None = None  # what a resumed run continues from
         self.previous_metrics: list[dict] = []  # the resumed run's rounds so far
 
     def open(self) -> RunOutputs:
         """Take the directory: create it, check it is writable, lock it, and apply the mode; return self."""
-        try:
-            self.directory.mkdir(parents=True, exist_ok=True)
-            probe = tempfile.NamedTemporaryFile(dir=self.directory, prefix=".write-test-")
-            probe.close()
-        except OSError as exc:
-            raise CvflError(f"cannot write to the output directory {self.directory}: {exc.strerror or exc}") from None
-        self._lock()
+        self._lock = take_directory(self.directory, self.lock_fd)
         try:
             self._apply_mode()
             self._metrics = open(self.directory / "metrics.jsonl", "a" if self.mode == "resume" else "w")
@@ -56,40 +223,23 @@ class RunOutputs:
             raise
         return self
 
-    def _lock(self) -> None:
-        path = self.directory / ".lock"
-        handle = open(path, "a+")
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as exc:
-            if exc.errno not in (errno.EAGAIN, errno.EACCES):
-                raise
-            handle.seek(0)
-            holder = handle.read().strip() or "unknown"
-            handle.close()
-            raise CvflError(f"the output directory {self.directory} is in use by another cvfl run (pid {holder})") from None
-        handle.seek(0)
-        handle.truncate()
-        handle.write(f"{os.getpid()}\n")
-        handle.flush()
-        self._lock_file = handle
-
     def _apply_mode(self) -> None:
-        present = [name for name in OUTPUTS if (self.directory / name).exists()]
-        if self.mode == "new" and present:
-            raise CvflError(f"{self.directory} already holds a run ({', '.join(present)}): "
-                            f"--resume continues it, --force starts over")
-        if self.mode == "force":
-            for name in present:
-                (self.directory / name).unlink()
+        check_outputs(self.directory, self.mode, self.config, self.command, held=True)
         if self.mode == "resume":
+            from cvfl.server.checkpoint import load_checkpoint
+
             self.checkpoint = load_checkpoint(self.directory)
             if self.checkpoint is None:
                 raise CvflError(f"nothing to resume in {self.directory}: no {CHECKPOINT} (start it without --resume)")
-            stored = self.directory / "config.toml"
-            if self.config is not None and stored.is_file() and load_config(stored) != self.config:
-                raise CvflError(f"--resume needs the run's own configuration: {stored} differs from the one given")
             self.previous_metrics = self._cut_metrics(self.checkpoint.round_index)
+            return
+        for name in OUTPUTS:  # --force; a new run has none of them
+            (self.directory / name).unlink(missing_ok=True)
+        # the run's config.toml from the start: never another run's beside this one's metrics
+        if self.config is not None:
+            self.write_atomic("config.toml", dumps_config(self.config))
+        else:
+            (self.directory / "config.toml").unlink(missing_ok=True)
 
     def _cut_metrics(self, rounds: int) -> list[dict]:
         """Return the first ``rounds`` whole lines of metrics.jsonl, the file rewritten to hold only them."""
@@ -117,7 +267,9 @@ class RunOutputs:
         os.fsync(self._metrics.fileno())
 
     def save_checkpoint(self, checkpoint: Checkpoint) -> None:
-        self._guard("checkpoint.npz", lambda: save_checkpoint(self.directory, checkpoint))
+        from cvfl.server.checkpoint import save_checkpoint
+
+        self._guard(CHECKPOINT, lambda: save_checkpoint(self.directory, checkpoint))
 
     def write_atomic(self, name: str, text: str) -> None:
         """Replace ``name`` by ``text`` atomically (temp file, fsync, rename)."""
@@ -149,12 +301,12 @@ class RunOutputs:
         if self._metrics is not None:
             self._metrics.close()
             self._metrics = None
-        if self._lock_file is not None:
-            self._lock_file.close()  # closing the descriptor releases the flock
-            self._lock_file = None
+        if self._lock is not None:
+            os.close(self._lock)  # the last descriptor of the lock closed releases the flock
+            self._lock = None
 
     def __enter__(self) -> RunOutputs:
-        return self.open() if self._lock_file is None else self
+        return self.open() if self._lock is None else self
 
     def __exit__(self, *exc) -> None:
         self.close()
