@@ -67,19 +67,25 @@ def simulate(
     data_dir: opt.DataDir = None,
     config: opt.ConfigFile = None,
     set_: opt.Set = None,
-    out: opt.Out = Path("runs/latest"),
+    out: opt.RunOut = None,
     resume: opt.Resume = False,
     force: opt.Force = False,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Run the CVFL process (or vanilla FL) in-process and write its metrics."""
-    cfg = opt.resolve(config, set_, data_dir, scenario=scenario, dataset=dataset, model=model, algorithm=algorithm,
-                      shift=shift, rounds=rounds, vehicles=vehicles, seed=seed)
+    mode, out = opt.output_mode(resume, force), opt.run_out(out, resume)
+    cfg = opt.resolve(config, set_, data_dir, resume_from=out if resume else None, scenario=scenario, dataset=dataset,
+                      model=model, algorithm=algorithm, shift=shift, rounds=rounds, vehicles=vehicles, seed=seed)
     from cvfl.common.datasets import locate_dataset
-    from cvfl.simulation import run_simulation
+    from cvfl.server.outputs import check_outputs
 
+    if out is not None:
+        check_outputs(out, mode, cfg, "cvfl simulate")  # refusals before torch and the data set are loaded
     if not cfg.run.task:
         locate_dataset(cfg.run.dataset, cfg.run.data_dir or None)  # fail before the progress bar starts
+    out = out or opt.new_out("simulate")
+    from cvfl.simulation import run_simulation
+
     label = run_label(cfg, f"{cfg.run.dataset}-{cfg.run.model}", *(["shift"] if cfg.run.shift else []))
     with _progress(quiet) as progress:
         bar = progress.add_task(label, total=cfg.run.rounds, acc="-", heads="-", part="-")
@@ -89,7 +95,7 @@ def simulate(
                 bar, advance=1, acc=f"{m['test_accuracy']:.3f}", heads=m["n_cluster_heads"], part=m["n_participants"]
             )
 
-        history, summary = run_simulation(cfg, out, on_round, mode=opt.output_mode(resume, force))
+        history, summary = run_simulation(cfg, out, on_round, mode=mode)
     print_summary(summary, out)
 
 
@@ -107,7 +113,7 @@ def launch(
     config: opt.ConfigFile = None,
     set_: opt.Set = None,
     time_scale: opt.TimeScale = None,
-    out: opt.Out = Path("runs/launch"),
+    out: opt.RunOut = None,
     resume: opt.Resume = False,
     force: opt.Force = False,
     insecure: bool = typer.Option(False, "--insecure", help="Plaintext gRPC (default: mutual TLS with a PKI made "
@@ -118,14 +124,20 @@ def launch(
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Run the same process as `cvfl simulate` as real processes: one cvfl-server and N cvfl-vehicle on loopback."""
-    cfg = opt.resolve(config, set_, data_dir, scenario=scenario, dataset=dataset, model=model, algorithm=algorithm,
-                      shift=shift, rounds=rounds, vehicles=vehicles, seed=seed, time_scale=time_scale)
+    mode, out = opt.output_mode(resume, force), opt.run_out(out, resume)
+    cfg = opt.resolve(config, set_, data_dir, resume_from=out if resume else None, scenario=scenario, dataset=dataset,
+                      model=model, algorithm=algorithm, shift=shift, rounds=rounds, vehicles=vehicles, seed=seed,
+                      time_scale=time_scale)
     from cvfl.common.datasets import locate_dataset
     from cvfl.launch import launch as run_launch, per_process_count
+    from cvfl.server.outputs import check_outputs
 
     group = per_process_count(per_process, cfg.run.vehicles)
+    if out is not None:
+        check_outputs(out, mode, cfg, "cvfl launch")  # refusals before any process starts
     if not cfg.run.task:
         locate_dataset(cfg.run.dataset, cfg.run.data_dir or None)
+    out = out or opt.new_out("launch")
     label = run_label(cfg, f"{cfg.run.vehicles} vehicles")
     with _progress(quiet) as progress:
         # the phases first: processes starting, vehicles joining; then the rounds
@@ -144,8 +156,7 @@ def launch(
                 progress.update(bar, advance=1, acc=f"{m['test_accuracy']:.3f}", heads=m["n_cluster_heads"],
                                 part=m["n_participants"])
 
-        summary = run_launch(cfg, out, on_event, mode=opt.output_mode(resume, force), tls=not insecure,
-                             per_process=group)
+        summary = run_launch(cfg, out, on_event, mode=mode, tls=not insecure, per_process=group)
     print_summary(summary, out, "cvfl launch")
 
 

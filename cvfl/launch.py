@@ -23,7 +23,7 @@ from pathlib import Path
 from cvfl.common import pki
 from cvfl.common.config import Config, dump_config
 from cvfl.common.errors import CvflError
-from cvfl.rounds.algorithm import BUILT_IN
+from cvfl.server.outputs import check_outputs, take_directory
 
 _STOP_WAIT_S = 5.0
 _MODE_FLAGS = {"new": [], "resume": ["--resume"], "force": ["--force"]}  # the server's, for its --out
@@ -48,12 +48,24 @@ def launch(
 
     ``mode`` is the server's for ``out_dir``: ``"new"``, ``"resume"`` or ``"force"``. ``per_process`` vehicles
     share one ``cvfl-vehicle`` process (``--vehicle-ids FIRST-LAST/STEP``: every STEP-th id, so that no process
-    holds a block of neighbouring ids); its log is ``vehicles-FIRST-LAST-step-STEP.log``.
+    holds a block of neighbouring ids); its log is ``vehicles-FIRST-LAST-step-STEP.log``. ``out_dir`` is locked
+    before anything is written there, until the end (the server inherits the lock): a launch refused changes nothing.
     """
     if per_process < 1:
         raise CvflError(f"per_process must be ≥ 1, got {per_process}")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    lock_fd = take_directory(out)  # before anything is written to OUT; the server inherits it (--lock-fd)
+    try:
+        check_outputs(out, mode, config, "cvfl launch", held=True)
+        return _launch(config, out, lock_fd, on_event, log_dir, extra_vehicle_args, mode, tls, per_process)
+    finally:
+        os.close(lock_fd)
+
+
+def _launch(config: Config, out: Path, lock_fd: int, on_event, log_dir, extra_vehicle_args, mode: str, tls: bool,
+            per_process: int) -> dict:
+    from cvfl.rounds.algorithm import BUILT_IN  # here: the launcher takes OUT before this import's 2 s
+
     tls_dir = run_pki(out / "tls", config.run.vehicles, reuse=mode == "resume") if tls else None
     server_tls = ["--tls-dir", str(tls_dir)] if tls_dir else ["--insecure"]
     # the operator chose this config: its plug-ins are theirs, so the vehicles may run them
@@ -74,8 +86,9 @@ def launch(
         try:
             server = subprocess.Popen(
                 [*program_command("cvfl.server.cli"), "--listen", "127.0.0.1:0", "--config", str(config_path),
-                 "--out", str(out), "--events", "--log-level", "INFO", *_MODE_FLAGS[mode], *server_tls],
-                stdout=subprocess.PIPE, stderr=log_file("server.log"), text=True,
+                 "--out", str(out), "--lock-fd", str(lock_fd), "--events", "--log-level", "INFO", *_MODE_FLAGS[mode],
+                 *server_tls],
+                stdout=subprocess.PIPE, stderr=log_file("server.log"), text=True, pass_fds=(lock_fd,),
             )
             children.append(server)
             address = None

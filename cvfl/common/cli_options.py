@@ -32,6 +32,9 @@ TimeScale = Annotated[
     typer.Option(help="Also wait the emulated durations × this factor (1 = real time; sets network.time_scale)."),
 ]
 Out = Annotated[Path, typer.Option(help="Output directory: config.toml, metrics.jsonl, summary.json, checkpoint.npz.")]
+RunOut = Annotated[Optional[Path], typer.Option(
+    "--out", help="Output directory: config.toml, metrics.jsonl, summary.json, checkpoint.npz (default: a new "
+                  "runs/COMMAND-DATE-TIME, which runs/latest then links to; with --resume: the run runs/latest names).")]
 Resume = Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its last checkpointed round.")]
 Force = Annotated[bool, typer.Option("--force", help="Start over in an --out that holds a run (its outputs are replaced).")]
 TlsDir = Annotated[Optional[Path], typer.Option(help="PKI directory of `cvfl certs`: mutual TLS with its CA and this "
@@ -80,8 +83,15 @@ def output_mode(resume: bool, force: bool) -> str:
 
 
 def resolve(config: Optional[Path], overrides: Optional[list[str]], data_dir: Optional[Path],
-            time_scale: Optional[float] = None, **run_options) -> Config:
-    """Return the config from file, flags and ``--set`` overrides (flags given as None are unset)."""
+            time_scale: Optional[float] = None, resume_from: Optional[Path] = None, **run_options) -> Config:
+    """Return the config from file, flags and ``--set`` overrides (flags given as None are unset).
+
+    ``resume_from``: the directory of the run ``--resume`` continues. Without ``--config`` its own
+    ``config.toml`` is what the flags change, not the defaults: ``--resume`` alone continues the run
+    as it was, and a flag given must agree with the run (the check names the keys that differ).
+    """
+    if config is None and resume_from is not None and (resume_from / "config.toml").is_file():
+        config = resume_from / "config.toml"
     if data_dir is not None:
         run_options["data_dir"] = str(data_dir)
     extra = [f"network.time_scale={time_scale}"] if time_scale is not None else []
@@ -89,6 +99,31 @@ def resolve(config: Optional[Path], overrides: Optional[list[str]], data_dir: Op
     for line in config_warnings(resolved):
         print(f"warning: {line}", file=sys.stderr)
     return resolved
+
+
+RUNS = Path("runs")  # where simulate and launch put a run given no --out
+
+
+def run_out(out: Optional[Path], resume: bool) -> Optional[Path]:
+    """Return the --out of simulate and launch: the one given; with --resume alone, the run runs/latest names;
+    else None: a new directory (:func:`new_out`), made once the checks passed."""
+    if out is not None or not resume:
+        return out
+    from cvfl.server.outputs import LATEST, latest_run
+
+    out = latest_run(RUNS)
+    print(f"resuming {out} ({RUNS / LATEST})", file=sys.stderr)
+    return out
+
+
+def new_out(command: str) -> Path:
+    """Return a new ``runs/COMMAND-DATE-TIME`` for a run given no --out, runs/latest linked to it; say so."""
+    from cvfl.server.outputs import LATEST, link_latest, new_run_directory
+
+    out = new_run_directory(RUNS, command)
+    note = link_latest(RUNS, out)
+    print(f"outputs in {out}/ ({note or f'{RUNS / LATEST} links to it'})", file=sys.stderr)
+    return out
 
 
 def run_app(app: typer.Typer, prog: str) -> None:

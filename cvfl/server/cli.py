@@ -15,6 +15,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Optional
 
 import typer
 
@@ -53,6 +54,8 @@ def serve(
     insecure: opt.Insecure = False,
     events: bool = typer.Option(False, help="Print one JSON line per event on stdout (for cvfl launch)."),
     log_level: str = typer.Option("WARNING", help="Python logging level."),
+    lock_fd: Optional[int] = typer.Option(None, "--lock-fd", hidden=True,
+                                          help="The lock of --out, taken already: cvfl launch hands it over."),
 ) -> None:
     """Run the CVFL round engine against remote cvfl-vehicle processes (waits for --vehicles to join).
 
@@ -60,13 +63,20 @@ def serve(
     its certificate names; SIGHUP re-reads the revocation list and ends revoked sessions.
     """
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(name)s %(message)s", stream=sys.stderr)
-    cfg = opt.resolve(config, set_, data_dir, scenario=scenario, dataset=dataset, model=model, algorithm=algorithm,
-                      shift=shift, rounds=rounds, vehicles=vehicles, seed=seed, time_scale=time_scale)
+    mode = opt.output_mode(resume, force)
+    cfg = opt.resolve(config, set_, data_dir, resume_from=out if resume else None, scenario=scenario, dataset=dataset,
+                      model=model, algorithm=algorithm, shift=shift, rounds=rounds, vehicles=vehicles, seed=seed,
+                      time_scale=time_scale)
     tls = opt.tls_material(tls_dir, tls_ca, tls_cert, tls_key, tls_crl, insecure, server=True)
-    from cvfl.server.outputs import RunOutputs
+    from cvfl.common.datasets import locate_dataset
+    from cvfl.server.outputs import RunOutputs, check_outputs
 
+    # refusals before torch and the data set are loaded (with --lock-fd, cvfl launch holds the lock)
+    check_outputs(out, mode, cfg, "cvfl-server", held=lock_fd is not None)
+    if not cfg.run.task:
+        locate_dataset(cfg.run.dataset, cfg.run.data_dir or None)
     # --out first: a directory in use, read-only or holding a run fails before anyone joins
-    with RunOutputs(out, opt.output_mode(resume, force), cfg) as outputs:
+    with RunOutputs(out, mode, cfg, "cvfl-server", lock_fd) as outputs:
         _serve(cfg, listen, outputs, events, tls)
 
 
