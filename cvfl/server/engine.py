@@ -33,6 +33,7 @@ from cvfl.rounds.delivery import deliver
 from cvfl.rounds.messages import Feedback, PlanInfo, RoundOutcome, RoundPlan
 from cvfl.rounds.timeline import actual_training_s, capped_deadline_s
 from cvfl.server.checkpoint import Checkpoint, capture_rng_states, restore_rng_states, state_fields
+from cvfl.server.checkpoint_contents import check_contents
 
 
 class Fleet(Protocol):
@@ -137,8 +138,14 @@ class RoundEngine:
                           self.state.elapsed_history, capture_rng_states())
 
     def restore(self, checkpoint: Checkpoint) -> int:
-        """Continue from ``checkpoint``: return the first round still to run."""
+        """Continue from ``checkpoint``: return the first round still to run.
+
+        Nothing of it is taken before all of it is checked against this run (its configuration, the algorithm's
+        initial state, the model's shape and dtype): a checkpoint that does not fit raises CheckpointError, and no
+        round starts, so no vehicle is sent a model that was not checked.
+        """
         template = self.state.algorithm  # the algorithm's initial state gives the state's type
+        check_contents(checkpoint, self.config, template)
         self.state = EngineState(dataclasses.replace(template, **checkpoint.algorithm_state),
                                  np.asarray(checkpoint.age_rounds, dtype=np.float64), checkpoint.elapsed_history)
         # continuous mobility moves round r's placement by round r's length: rebuild them in order
