@@ -51,6 +51,7 @@ class CheckpointError(CvflError):
 
 
 def refuse(path: str | Path, problem: str, remedy: str = "--force starts the run over") -> CheckpointError:
+    """Return the one-line error that the checkpoint ``path`` is not resumed: what is wrong, and what to do."""
     return CheckpointError(f"cannot resume from {path}: {problem}; {remedy}")
 
 
