@@ -432,16 +432,14 @@ def test_a_session_carrying_what_is_not_its_own_valid_feedback_is_ended_and_noth
     session.close()
 
 
-def test_a_session_must_open_with_its_subscribe_message_and_in_time(grpc_loopback, monkeypatch):
-    from cvfl.common import wire
-
+def test_a_session_must_open_with_its_subscribe_message_and_in_time(grpc_loopback):
     fleet, stub = _session_fleet(grpc_loopback)
     session = _Session(stub)
     session.send(feedback=_feedback(0, 1))
     _expect(lambda: next(session.stream), C.INVALID_ARGUMENT, "a session starts with its subscribe message")
     session.close()
-    monkeypatch.setattr(wire, "FIRST_CHUNK_S", 0.3)
+    fleet.gate.first_message_s = 0.3
     silent = _Session(stub)  # opens the stream and never says who it is
-    _expect(lambda: next(silent.stream), C.CANCELLED, "a session's subscribe message did not come within 0.3 s")
+    _expect(lambda: next(silent.stream), C.DEADLINE_EXCEEDED, "the first message of Session did not come within 0.3 s")
     silent.close()
     assert fleet.wait_for_vehicles(1, 0.2) == []

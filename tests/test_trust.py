@@ -202,12 +202,13 @@ def test_two_hundred_idle_streams_from_an_enrolled_vehicle_change_nothing(tmp_pa
             for k in range(config.run.vehicles):
                 server.start_vehicle(vehicle_id=k)
             summary = server.next("done")["summary"]
+            during = list(refused)  # while the server served (after it, calls end UNAVAILABLE)
             assert server.process.wait(timeout=120) == 0
         finally:
             stop.set()
         assert summary["vehicles_lost"] == 0
         assert_same_metrics(server.metrics(), simulated)  # same schedule, same accuracy as unattacked
-        assert grpc.StatusCode.RESOURCE_EXHAUSTED in refused  # the attack was on, and was held back
+        assert during and set(during) == {DENIED}  # the attack was on, and refused before it held anything
 
 
 def test_a_vehicle_runs_no_task_it_did_not_allow(tmp_path):
@@ -335,8 +336,8 @@ def test_an_update_stream_that_never_sends_is_cancelled(tmp_path):
                                    host_name=pki.vehicle_host_name(0)))
         started = time.monotonic()
         error = _refusal(lambda: stub.Submit(silent(), timeout=60))
-        assert error.code() == grpc.StatusCode.CANCELLED
-        assert time.monotonic() - started < 20  # the first-chunk deadline (10 s), not the caller's 60 s
+        assert error.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+        assert time.monotonic() - started < 20  # the first-message deadline (10 s), not the caller's 60 s
     finally:
         never.set()
         head.stop(None)

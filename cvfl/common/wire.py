@@ -106,17 +106,20 @@ def unary(handler: Callable, reply_type: type[Message], gate, method: str) -> gr
     """Return an asyncio unary handler that receives raw bytes, so undecodable requests get our message.
 
     ``gate.admit(context, method)`` (a :class:`cvfl.common.guard.Gate`) admits the call first and gives the
-    handler, ``handler(raw, context, caller)`` (a function or a coroutine function), its caller.
+    handler, ``handler(raw, context, caller)`` (a function or a coroutine function), its caller. It is served
+    as a client stream of one message (the same on the wire): gRPC would read a unary request before any code of
+    ours runs, and the call would hold its slot waiting for it, judged or not.
     """
 
-    async def call(raw: bytes, context: grpc.aio.ServicerContext):
+    async def call(raw_iterator: AsyncIterator[bytes], context: grpc.aio.ServicerContext):
         try:
             async with gate.admit(context, method) as caller:
+                raw = await first_message(raw_iterator, f"the request of {method}", gate.first_message_s)
                 return await _result(handler(raw, context, caller))
         except Rejected as exc:
             await _abort(context, exc)
 
-    return grpc.unary_unary_rpc_method_handler(call, response_serializer=reply_type.SerializeToString)
+    return grpc.stream_unary_rpc_method_handler(call, response_serializer=reply_type.SerializeToString)
 
 
 def client_stream(handler: Callable, reply_type: type[Message], gate, method: str) -> grpc.RpcMethodHandler:
@@ -125,7 +128,8 @@ def client_stream(handler: Callable, reply_type: type[Message], gate, method: st
     async def call(raw_iterator: AsyncIterator[bytes], context: grpc.aio.ServicerContext):
         try:
             async with gate.admit(context, method) as caller:
-                return await _result(handler(raw_iterator, context, caller))
+                raw_messages = await _first_in_time(raw_iterator, method, gate)
+                return await _result(handler(raw_messages, context, caller))
         except Rejected as exc:
             await _abort(context, exc)
 
@@ -133,24 +137,31 @@ def client_stream(handler: Callable, reply_type: type[Message], gate, method: st
 
 
 def server_stream(handler: Callable, reply_type: type[Message], gate, method: str) -> grpc.RpcMethodHandler:
-    """Return an asyncio server-stream handler: ``handler(raw, context, caller)`` is an async generator."""
-    return grpc.unary_stream_rpc_method_handler(_streaming(handler, gate, method),
-                                                response_serializer=reply_type.SerializeToString)
+    """Return an asyncio server-stream handler: ``handler(raw, context, caller)`` is an async generator.
+
+    Served as a bidirectional stream, as :func:`unary` is served as a client stream (admitted before the read).
+    """
+    return grpc.stream_stream_rpc_method_handler(_streaming(handler, gate, method, unary_request=True),
+                                                 response_serializer=reply_type.SerializeToString)
 
 
 def bidi_stream(handler: Callable, reply_type: type[Message], gate, method: str) -> grpc.RpcMethodHandler:
     """Return an asyncio bidirectional-stream handler: ``handler(raw_messages, context, caller)`` is an async
     generator reading an async iterator of raw messages."""
-    return grpc.stream_stream_rpc_method_handler(_streaming(handler, gate, method),
+    return grpc.stream_stream_rpc_method_handler(_streaming(handler, gate, method, unary_request=False),
                                                  response_serializer=reply_type.SerializeToString)
 
 
-def _streaming(handler: Callable, gate, method: str) -> Callable:
+def _streaming(handler: Callable, gate, method: str, unary_request: bool) -> Callable:
     """Return the body of a handler that streams its replies: admitted by ``gate``, a refusal ends the stream."""
 
-    async def call(request, context: grpc.aio.ServicerContext):  # one raw request, or an async iterator of them
+    async def call(raw_iterator: AsyncIterator[bytes], context: grpc.aio.ServicerContext):
         try:
             async with gate.admit(context, method) as caller:
+                if unary_request:
+                    request = await first_message(raw_iterator, f"the request of {method}", gate.first_message_s)
+                else:
+                    request = await _first_in_time(raw_iterator, method, gate)
                 async for reply in handler(request, context, caller):
                     yield reply
         except Rejected as exc:
@@ -159,15 +170,29 @@ def _streaming(handler: Callable, gate, method: str) -> Callable:
     return call
 
 
-async def first_message(raw_iterator: AsyncIterator[bytes], what: str) -> bytes:
+async def _first_in_time(raw_iterator: AsyncIterator[bytes], method: str, gate) -> AsyncIterator[bytes]:
+    """Return the stream's messages once its first came within ``gate.first_message_s``; Rejected when it did not."""
+    iterator = aiter(raw_iterator)
+    first = await first_message(iterator, f"the first message of {method}", gate.first_message_s)
+
+    async def messages() -> AsyncIterator[bytes]:
+        yield first
+        async for raw in iterator:
+            yield raw
+
+    return messages()
+
+
+async def first_message(raw_iterator: AsyncIterator[bytes], what: str, timeout_s: float | None = None) -> bytes:
     """Return the first raw message of a stream; Rejected when there is none or it does not come within
-    :data:`FIRST_CHUNK_S` (``what`` names it)."""
+    ``timeout_s`` (default :data:`FIRST_CHUNK_S`; ``what`` names it)."""
+    timeout_s = FIRST_CHUNK_S if timeout_s is None else timeout_s
     try:
-        return await asyncio.wait_for(anext(aiter(raw_iterator)), FIRST_CHUNK_S)
+        return await asyncio.wait_for(anext(aiter(raw_iterator)), timeout_s)
     except StopAsyncIteration:
         raise Rejected(grpc.StatusCode.INVALID_ARGUMENT, f"empty stream: {what} must come first") from None
     except TimeoutError:
-        raise Rejected(grpc.StatusCode.CANCELLED, f"{what} did not come within {FIRST_CHUNK_S:g} s") from None
+        raise Rejected(grpc.StatusCode.DEADLINE_EXCEEDED, f"{what} did not come within {timeout_s:g} s") from None
 
 
 # -- updates ----------------------------------------------------------------------
@@ -182,8 +207,8 @@ def update_chunks(header: pb.UpdateHeader, delta: np.ndarray) -> Iterator[pb.Upd
 
 
 FIRST_CHUNK_S = 10.0
-"""Wall-clock seconds a receiver waits for the first message of a stream (an update's header, a session's
-subscription) before cancelling it."""
+"""Wall-clock seconds a receiver waits for the first message of a call (a request, an update's header, a session's
+subscription) before ending it DEADLINE_EXCEEDED (the default of a Gate's ``first_message_s``)."""
 
 
 async def read_update(
@@ -192,7 +217,7 @@ async def read_update(
     """Return the header of a streamed update and a coroutine function that reads and validates its tensor.
 
     The caller checks the header (round, sender, duplicates) before paying for the data.
-    A stream whose header does not come within :data:`FIRST_CHUNK_S` is refused ``CANCELLED``;
+    A stream whose header does not come within :data:`FIRST_CHUNK_S` is refused ``DEADLINE_EXCEEDED``;
     one that sends more than its header announces is cut off there, not read to its end.
     """
     iterator = aiter(raw_iterator)

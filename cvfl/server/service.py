@@ -7,8 +7,10 @@ instruction carries each planned vehicle's own plan. Every wait has a deadline
 The server decides what is on time from the emulated timeline it planned; it does
 not trust a sender's claims about itself.
 
-Every call passes a :class:`~cvfl.common.guard.Gate` first. With TLS a caller speaks
-only for the vehicle its certificate names; each vehicle has one live session (a
+Every call passes a :class:`~cvfl.common.guard.Gate` first, before it may wait for its
+request: with TLS only a certificate of this run's fleet that is not revoked gets in
+(Join: any id of the fleet; every other method: a vehicle that joined), within its
+budget. A caller speaks only for the vehicle its certificate names; each vehicle has one live session (a
 second Subscribe is refused, and only the caller's own stream ends its session);
 refusals tell a caller only about its own messages — what concerns other
 vehicles stays in the server's log.
@@ -29,7 +31,7 @@ from cvfl.common import aio
 from cvfl.common.aggregation import Update
 from cvfl.common.aio import AsyncServer, event_loop
 from cvfl.common.errors import QuorumLost
-from cvfl.common.guard import CALLS_PER_CALLER, Caller, Gate, authorize
+from cvfl.common.guard import UNJUDGED_CALLS, Caller, Gate, authorize, fleet_calls, in_fleet
 from cvfl.common.tls import Tls
 from cvfl.common.wire import (
     PROTOCOL_VERSION,
@@ -112,6 +114,7 @@ class RemoteFleet:
         self.on_plan = on_plan  # called with each RoundPlan before its instructions go out
         self.on_join = on_join  # called with the id of each vehicle that (re)subscribes
         self.gate = gate or Gate(tls=False, max_call_s=grace_s)
+        self.gate.limit(in_fleet(vehicles, joined=self.links.__contains__), fleet_calls(vehicles))
         self.quorum = quorum  # fewer vehicles connected than this when a round starts: the run ends
 
     # -- gRPC -----------------------------------------------------------------
@@ -480,10 +483,11 @@ def serve(fleet: RemoteFleet, listen: str, max_message_bytes: int, tls: Tls | No
     """Start the MEC service on ``listen`` (port 0 = any free port, over mTLS with ``tls``); return it and the port.
 
     It serves on this process's asyncio loop (:mod:`cvfl.common.aio`): an open stream
-    costs a coroutine, not a thread. It holds at most the calls the fleet's vehicles may
-    hold at once (a session and :data:`~cvfl.common.guard.CALLS_PER_CALLER` more each);
-    calls beyond are refused, not queued. CvflError when the port is taken (one server per port).
+    costs a coroutine, not a thread. Its gate holds at most the calls the fleet's vehicles
+    may hold at once (:func:`~cvfl.common.guard.fleet_calls`), and refuses the rest before they read anything:
+    there is no pool of gRPC's own (``maximum_concurrent_rpcs``), which counted refused and
+    unjudged calls too, so that any caller could fill it. CvflError when the port is taken
+    (one server per port).
     """
-    calls = fleet.max_vehicles * (CALLS_PER_CALLER + 1) + 16  # every session and its budget of calls at once
-    return aio.serve(fleet.handlers(), listen, server_options(max_message_bytes, calls), tls,
-                     maximum_concurrent_rpcs=calls)
+    pending = fleet.gate.max_calls or fleet_calls(fleet.max_vehicles)
+    return aio.serve(fleet.handlers(), listen, server_options(max_message_bytes, pending + UNJUDGED_CALLS), tls)

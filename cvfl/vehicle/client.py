@@ -24,7 +24,7 @@ from cvfl.common.config import Config, loads_config
 from cvfl.common.codec import CodecError
 from cvfl.common.errors import CvflError
 from cvfl.common.memory import memory_line
-from cvfl.common.guard import Gate
+from cvfl.common.guard import UNJUDGED_CALLS, Gate, in_fleet
 from cvfl.common.pki import vehicle_host_name
 from cvfl.common.tls import Tls, bind, open_aio_channel
 from cvfl.common.wire import PROTOCOL_VERSION, channel_options, check_reply, read_tensor, server_options, update_chunks
@@ -49,7 +49,7 @@ TRANSIENT = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED, grp
 """Refusals a vehicle retries: the server is away, busy, or cut the call short."""
 
 V2V_CALLS = 64
-"""Calls a head's V2V service serves at once (each member may hold one upload stream)."""
+"""Calls a head's V2V service admits at once (each member may hold one upload stream); its gate counts them."""
 
 MAX_BYTES = 4 * 1024 * 1024
 
@@ -95,7 +95,7 @@ class VehicleProcess:
         channel = open_aio_channel(self.server_address, self.tls, channel_options(MAX_BYTES))
         mec = rpc.MecStub(channel)
         # The V2V port is bound before joining (its address is announced at join) and serves once we know who we are.
-        v2v = grpc.aio.server(options=server_options(MAX_BYTES, V2V_CALLS), maximum_concurrent_rpcs=V2V_CALLS)
+        v2v = grpc.aio.server(options=server_options(MAX_BYTES, V2V_CALLS + UNJUDGED_CALLS))
         session: VehicleSession | None = None
         try:
             port = bind(v2v, self.v2v_listen, self.tls)
@@ -115,7 +115,8 @@ class VehicleProcess:
             check_code(config, *self.allowed)
             num_parameters = int(reply.num_parameters)
             self.head_gate = Gate(tls=self.tls is not None, max_call_s=config.network.grace_s,
-                                  revoked=self.tls.revoked() if self.tls else frozenset())
+                                  revoked=self.tls.revoked() if self.tls else frozenset(),
+                                  admission=in_fleet(config.run.vehicles), max_calls=V2V_CALLS)
             head = HeadService(vehicle_id, num_parameters, MAX_BYTES, plan_wait_s=config.network.grace_s / 2,
                                gate=self.head_gate)
             v2v.add_generic_rpc_handlers(tuple(head.handlers()))

@@ -4,8 +4,10 @@ Every vehicle serves it; it accepts updates only in rounds where the vehicle is 
 cluster-head, only from the members the MEC matched to it, and only if the
 member's emulated arrival (from the head's plan, computed by the server) meets
 the member's deadline: the receiver decides, not the sender. With TLS a sender is
-the vehicle its certificate names; a vehicle that is not a member of this head's
-current cluster learns nothing from the refusal (no round, no member list).
+the vehicle its certificate names, judged by the head's gate before its stream may
+wait for a header (a certificate not of the run's fleet, or revoked, holds nothing);
+a vehicle that is not a member of this head's current cluster learns nothing from
+the refusal (no round, no member list).
 """
 
 from __future__ import annotations
