@@ -63,7 +63,7 @@ def _rounds(outputs: RunOutputs, writer: int, crash_after: int | None, shared) -
     lineage = load_config(outputs.directory / "config.toml").run.seed
     first = outputs.checkpoint.round_index + 1 if outputs.checkpoint is not None else 1
     for round_index in range(first, ROUNDS + 1):
-        time.sleep(random.uniform(0, 0.004))
+        time.sleep(random.uniform(0, 0.02))  # a round: long enough for the others to arrive meanwhile
         outputs.append_metrics({"round": round_index, "lineage": lineage, "writer": writer})
         outputs.save_checkpoint(_checkpoint(round_index))
         if crash_after is not None and round_index >= crash_after:
@@ -93,7 +93,7 @@ def _outcome(directory: Path, writer: int, outcome: str) -> None:
 def _contender(directory: Path, writer: int, kind: str, mode: str, lineage: int | None, delay_s: float,
                crash_after: int | None, shared) -> None:
     random.seed(writer)
-    time.sleep(delay_s)
+    time.sleep(max(0.0, shared["start"] + delay_s - time.monotonic()))  # all forked before the first starts
     config = _config(lineage) if lineage is not None else None
     try:
         if kind == "launcher":
@@ -148,12 +148,13 @@ def _one_race(directory: Path, rng: random.Random, context) -> None:
                 outputs.append_metrics({"round": round_index, "lineage": 0, "writer": -1})
                 outputs.save_checkpoint(_checkpoint(round_index))
     shared = {"lock": context.Lock(), "holders": context.Value("i", 0), "most": context.Value("i", 0),
-              "next": context.Value("i", 0), "order": context.Array("i", [-1] * 8)}
+              "next": context.Value("i", 0), "order": context.Array("i", [-1] * 8),
+              "start": time.monotonic() + 0.1}
     plans = []
     for writer in range(rng.randint(3, 8)):
         mode = rng.choice(["new", "force", "resume", "resume"])
         lineage = (writer + 1 if mode != "resume" else rng.choice([None, None, 0, writer + 1]))
-        plans.append((writer, rng.choice(["run", "run", "launcher"]), mode, lineage, rng.uniform(0, 0.03),
+        plans.append((writer, rng.choice(["run", "run", "launcher"]), mode, lineage, rng.uniform(0, 0.05),
                       rng.choice([None, None, 1, 2, 3])))
     processes = [context.Process(target=_contender, args=(run, *plan, shared)) for plan in plans]
     for process in processes:
