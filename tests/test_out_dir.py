@@ -125,7 +125,7 @@ def test_resume_with_the_same_values_given_is_accepted(tmp_path):
 
 
 def test_a_new_run_directory_never_collides(tmp_path):
-    from cvfl.server.outputs import new_run_directory
+    from cvfl.common.run_dirs import new_run_directory
 
     first = new_run_directory(tmp_path, "simulate", "20261221-181500")
     second = new_run_directory(tmp_path, "simulate", "20261221-181500")
@@ -136,7 +136,7 @@ def test_a_new_run_directory_never_collides(tmp_path):
 
 
 def test_latest_is_a_symlink_replaced_in_place(tmp_path):
-    from cvfl.server.outputs import link_latest, new_run_directory
+    from cvfl.common.run_dirs import link_latest, new_run_directory
 
     first = new_run_directory(tmp_path, "simulate", "20261221-181500")
     second = new_run_directory(tmp_path, "launch", "20261221-181501")
@@ -147,7 +147,7 @@ def test_latest_is_a_symlink_replaced_in_place(tmp_path):
 
 
 def test_latest_as_a_real_directory_of_an_older_cvfl_is_left_alone(tmp_path):
-    from cvfl.server.outputs import link_latest, new_run_directory
+    from cvfl.common.run_dirs import link_latest, new_run_directory
 
     (tmp_path / "latest").mkdir()
     (tmp_path / "latest" / "metrics.jsonl").write_text("{}\n")

@@ -12,6 +12,7 @@ from cvfl.common.choices import ALGORITHMS, DATASETS, MODELS, SCENARIOS
 from cvfl.common.config import Config, load_config
 from cvfl.common.config_warnings import config_warnings
 from cvfl.common.errors import CvflError
+from cvfl.common.run_dirs import LATEST, latest_run, link_latest, new_run_directory
 
 Scenario = Annotated[Optional[str], typer.Option(help=f"World: {' | '.join(SCENARIOS)} (default: freeway).")]
 Dataset = Annotated[Optional[str], typer.Option(help=f"Data set: {' | '.join(DATASETS)} (default: fmnist).")]
@@ -109,8 +110,6 @@ def run_out(out: Optional[Path], resume: bool) -> Optional[Path]:
     else None: a new directory (:func:`new_out`), made once the checks passed."""
     if out is not None or not resume:
         return out
-    from cvfl.server.outputs import LATEST, latest_run
-
     out = latest_run(RUNS)
     print(f"resuming {out} ({RUNS / LATEST})", file=sys.stderr)
     return out
@@ -118,8 +117,6 @@ def run_out(out: Optional[Path], resume: bool) -> Optional[Path]:
 
 def new_out(command: str) -> Path:
     """Return a new ``runs/COMMAND-DATE-TIME`` for a run given no --out, runs/latest linked to it; say so."""
-    from cvfl.server.outputs import LATEST, link_latest, new_run_directory
-
     out = new_run_directory(RUNS, command)
     note = link_latest(RUNS, out)
     print(f"outputs in {out}/ ({note or f'{RUNS / LATEST} links to it'})", file=sys.stderr)
