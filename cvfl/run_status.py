@@ -18,12 +18,17 @@ def run_status(directory: str | Path) -> dict:
         raise CvflError(f"{out} holds no run (no config.toml)")
     config = load_config(out / "config.toml")
     rounds = _whole_lines(out / "metrics.jsonl")
-    checkpoint = load_checkpoint(out)
+    try:
+        checkpoint, untrusted = load_checkpoint(out), None
+    except CvflError as exc:  # e.g. a run gathered from elsewhere, without the key beside it: still a run to report
+        checkpoint, untrusted = None, str(exc)
     holder = lock_holder(out)
     if holder is not None:
         state = f"running (pid {holder})"
     elif (out / "summary.json").is_file() and len(rounds) == config.run.rounds:
         state = "finished"
+    elif untrusted is not None:
+        state = f"stopped; not resumable: {untrusted}"
     elif checkpoint is not None:
         state = f"stopped after round {checkpoint.round_index}: `--out {out} --resume` (no other options) continues it"
     else:

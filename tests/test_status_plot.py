@@ -42,6 +42,19 @@ def test_status_of_a_stopped_run_says_it_resumes(tmp_path):
     assert status["state"] == f"stopped after round 2: `--out {out} --resume` (no other options) continues it"
 
 
+def test_status_of_a_run_moved_away_from_its_checkpoint_key_reports_it_not_resumable(tmp_path):
+    import shutil
+
+    run_simulation(blobs_config(rounds=2, seed=1), tmp_path / "made" / "run")
+    moved = tmp_path / "moved" / "run"  # e.g. gathered from a Ray node: .checkpoint-key stayed behind
+    shutil.copytree(tmp_path / "made" / "run", moved)
+    assert run_status(moved)["state"] == "finished" and run_status(moved)["checkpointed_round"] == 0
+    dump_config(blobs_config(rounds=4, seed=1), moved / "config.toml")  # as if stopped after round 2 of 4
+    (moved / "summary.json").unlink()
+    state = run_status(moved)["state"]
+    assert state.startswith("stopped; not resumable: ") and "checkpoint.npz" in state
+
+
 def test_status_of_a_live_run_names_its_pid(finished):
     with RunOutputs(finished, "resume", None):  # this process holds the directory, as a live run would
         assert run_status(finished)["state"] == f"running (pid {os.getpid()})"
