@@ -199,7 +199,10 @@ def plot(
     run_dirs: list[Path] = typer.Argument(..., help="Output directories of runs (--out of simulate, launch, cvfl-server)."),
     out: Path = typer.Option(Path("runs/plot.png"), help="The PNG to write."),
 ) -> None:
-    """Draw test accuracy, participants and lost updates per round of single runs, as one PNG."""
+    """Draw test accuracy, participants, lost updates and cluster-heads per round of single runs, as one PNG.
+
+    The round of update clustering (Step 5), where a run has one, is marked on every panel.
+    """
     from cvfl.run_plot import plot_runs
 
     out_console.print(f"wrote {plot_runs(run_dirs, out)}")
