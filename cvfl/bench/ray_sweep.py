@@ -24,12 +24,16 @@ from typing import Any
 
 import numpy as np
 
+from cvfl.server.checkpoint_integrity import KEY, MANIFEST
 from cvfl.server.engine import TIMING_FIELDS
 
 SUMMARY_TIMING_FIELDS = ("wall_seconds", "round_wall_seconds")
 """A summary's wall-clock fields; a metrics row's are :data:`cvfl.server.engine.TIMING_FIELDS`."""
 
-_SKIPPED_FILES = {".lock", "runs-log.jsonl", "error.txt"}  # a pid, timings, and tracebacks naming a directory
+# a pid, timings, tracebacks naming a directory, and the secret that signs a tree's checkpoints
+_SKIPPED_FILES = {".lock", "runs-log.jsonl", "error.txt", KEY}
+# what binds a checkpoint to its run's own files (their digests and signature), not what it holds
+_BINDING = ("sha256", "hmac_sha256", "metrics_sha256")
 
 
 def _is_timing(key: str) -> bool:
@@ -49,6 +53,12 @@ def _same(a: Any, b: Any) -> bool:
     return type(a) is type(b) and a == b
 
 
+def _manifest(arrays: Any) -> dict:
+    """Return a checkpoint's manifest without what binds it to its own run's files."""
+    manifest = json.loads(arrays[MANIFEST].tobytes())
+    return {k: v for k, v in manifest.items() if k not in _BINDING}
+
+
 def _file_difference(a: Path, b: Path) -> str | None:
     """Return how two output files differ outside their timing fields, or None if they do not."""
     if a.name == "metrics.jsonl":
@@ -66,7 +76,10 @@ def _file_difference(a: Path, b: Path) -> str | None:
         with np.load(a) as arrays_a, np.load(b) as arrays_b:
             if sorted(arrays_a.files) != sorted(arrays_b.files):
                 return "holds other arrays"
-            differing = [k for k in arrays_a.files if not np.array_equal(arrays_a[k], arrays_b[k], equal_nan=arrays_a[k].dtype.kind in "fc")]
+            differing = [k for k in arrays_a.files if k != MANIFEST and not np.array_equal(
+                arrays_a[k], arrays_b[k], equal_nan=arrays_a[k].dtype.kind in "fc")]
+            if MANIFEST in arrays_a.files and _manifest(arrays_a) != _manifest(arrays_b):
+                differing.append(MANIFEST)
         return f"arrays {', '.join(differing)} differ" if differing else None
     return None if a.read_bytes() == b.read_bytes() else "differs"
 
