@@ -11,7 +11,7 @@ from rich.progress import BarColumn, Progress, TextColumn
 from rich.table import Table
 
 from cvfl.common import cli_options as opt
-from cvfl.common.config import DATASETS, load_config
+from cvfl.common.config import DATASETS, Config, load_config
 from cvfl.common.errors import CvflError
 from cvfl.run_progress import round_progress, run_label
 
@@ -73,17 +73,9 @@ def simulate(
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Run the CVFL process (or vanilla FL) in-process and write its metrics."""
-    mode, out = opt.output_mode(resume, force), opt.run_out(out, resume)
-    cfg = opt.resolve(config, set_, data_dir, resume_from=out if resume else None, scenario=scenario, dataset=dataset,
-                      model=model, algorithm=algorithm, shift=shift, rounds=rounds, vehicles=vehicles, seed=seed)
-    from cvfl.common.datasets import locate_dataset
-    from cvfl.server.outputs import check_outputs
-
-    if out is not None:
-        check_outputs(out, mode, cfg, "cvfl simulate")  # refusals before torch and the data set are loaded
-    if not cfg.run.task:
-        locate_dataset(cfg.run.dataset, cfg.run.data_dir or None)  # fail before the progress bar starts
-    out = out or opt.new_out("simulate")
+    mode, out, cfg = _checked_run("simulate", out, resume, force, config, set_, data_dir, scenario=scenario,
+                                  dataset=dataset, model=model, algorithm=algorithm, shift=shift, rounds=rounds,
+                                  vehicles=vehicles, seed=seed)
     from cvfl.simulation import run_simulation
 
     label = run_label(cfg, f"{cfg.run.dataset}-{cfg.run.model}", *(["shift"] if cfg.run.shift else []))
@@ -96,7 +88,7 @@ def simulate(
             )
 
         history, summary = run_simulation(cfg, out, on_round, mode=mode)
-    print_summary(summary, out)
+    print_summary(summary, out, cfg)
 
 
 @app.command()
@@ -124,20 +116,12 @@ def launch(
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Run the same process as `cvfl simulate` as real processes: one cvfl-server and N cvfl-vehicle on loopback."""
-    mode, out = opt.output_mode(resume, force), opt.run_out(out, resume)
-    cfg = opt.resolve(config, set_, data_dir, resume_from=out if resume else None, scenario=scenario, dataset=dataset,
-                      model=model, algorithm=algorithm, shift=shift, rounds=rounds, vehicles=vehicles, seed=seed,
-                      time_scale=time_scale)
-    from cvfl.common.datasets import locate_dataset
     from cvfl.launch import launch as run_launch, per_process_count
-    from cvfl.server.outputs import check_outputs
 
+    mode, out, cfg = _checked_run("launch", out, resume, force, config, set_, data_dir, scenario=scenario,
+                                  dataset=dataset, model=model, algorithm=algorithm, shift=shift, rounds=rounds,
+                                  vehicles=vehicles, seed=seed, time_scale=time_scale)
     group = per_process_count(per_process, cfg.run.vehicles)
-    if out is not None:
-        check_outputs(out, mode, cfg, "cvfl launch")  # refusals before any process starts
-    if not cfg.run.task:
-        locate_dataset(cfg.run.dataset, cfg.run.data_dir or None)
-    out = out or opt.new_out("launch")
     label = run_label(cfg, f"{cfg.run.vehicles} vehicles")
     with _progress(quiet) as progress:
         # the phases first: processes starting, vehicles joining; then the rounds
@@ -157,7 +141,23 @@ def launch(
                                 part=m["n_participants"])
 
         summary = run_launch(cfg, out, on_event, mode=mode, tls=not insecure, per_process=group)
-    print_summary(summary, out, "cvfl launch")
+    print_summary(summary, out, cfg, "cvfl launch")
+
+
+def _checked_run(command: str, out: Optional[Path], resume: bool, force: bool, config: Optional[Path],
+                 overrides: Optional[list[str]], data_dir: Optional[Path], **flags) -> tuple[str, Path, Config]:
+    """Return the mode, output directory and config of a simulate or launch run, refused (if it must be) before
+    torch, the data set or any process: an --out in use or holding a run, nothing to resume, no data set."""
+    from cvfl.common.datasets import locate_dataset
+    from cvfl.server.outputs import check_outputs
+
+    mode, out = opt.output_mode(resume, force), opt.run_out(out, resume)
+    cfg = opt.resolve(config, overrides, data_dir, resume_from=out if resume else None, **flags)
+    if out is not None:
+        check_outputs(out, mode, cfg, f"cvfl {command}")
+    if not cfg.run.task:
+        locate_dataset(cfg.run.dataset, cfg.run.data_dir or None)
+    return mode, out or opt.new_out(command), cfg
 
 
 def _progress(quiet: bool) -> Progress:
@@ -174,13 +174,11 @@ def print_key_values(title: str, values: dict, header: str = "measure", digits: 
     out_console.print(table)
 
 
-def print_summary(summary: dict, out: Path, title: str = "cvfl simulate") -> None:
-    """Print the run's summary; its detection rows only when the run (``out/config.toml``) has an attack or a defence."""
+def print_summary(summary: dict, out: Path, config: Config, title: str = "cvfl simulate") -> None:
+    """Print the run's summary; its detection rows only when ``config`` has an attack or a defence."""
     from cvfl.server.detection import SCORES, attacked, defended
 
-    stored = out / "config.toml"
-    config = load_config(stored) if stored.is_file() else None
-    if config is None or not (attacked(config) or defended(config)):
+    if not (attacked(config) or defended(config)):
         summary = {k: v for k, v in summary.items() if k not in (*SCORES, "suspects")}
     print_key_values(f"{title} — summary", summary, header="metric", digits=4)
     out_console.print(f"outputs in {out}/ (config.toml, metrics.jsonl, summary.json)")

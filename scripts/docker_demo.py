@@ -328,9 +328,11 @@ def main() -> int:
             project.copy_out("demo", out)
             summary = json.loads((out / "summary.json").read_text())
             from cvfl.cli import print_summary
+            from cvfl.common.config import load_config
 
             transport = "in plaintext (--insecure)" if insecure else "over mutual TLS"
-            print_summary(summary, out, title=f"docker compose ({vehicles} vehicles, {rounds} rounds, {transport})")
+            print_summary(summary, out, load_config(out / "config.toml"),
+                          title=f"docker compose ({vehicles} vehicles, {rounds} rounds, {transport})")
             (server,) = project.containers("server")
             problems = transport_problems(project.logs(server), summary, vehicles, insecure)
             if failed:

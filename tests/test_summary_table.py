@@ -6,7 +6,6 @@ import pytest
 from rich.console import Console
 
 import cvfl.cli
-from cvfl.common.config import dump_config
 from tests.conftest import blobs_config
 
 SUMMARY = {"algorithm": "cvfl", "final_test_accuracy": 0.5, "detection_precision": "no attack",
@@ -15,10 +14,9 @@ SUMMARY = {"algorithm": "cvfl", "final_test_accuracy": 0.5, "detection_precision
 
 
 def _printed(tmp_path, monkeypatch, *overrides: str) -> str:
-    dump_config(blobs_config(*overrides), tmp_path / "config.toml")
     screen = io.StringIO()
     monkeypatch.setattr(cvfl.cli, "out_console", Console(file=screen, width=100))
-    cvfl.cli.print_summary(SUMMARY, tmp_path)
+    cvfl.cli.print_summary(SUMMARY, tmp_path, blobs_config(*overrides))
     return screen.getvalue()
 
 
