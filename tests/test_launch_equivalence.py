@@ -28,10 +28,12 @@ def _launched(config, out, per_process: int = 5) -> list[dict]:
 
 def test_a_run_with_lost_updates_is_the_same_over_the_network(tmp_path):
     config = blobs_config(*LOSSY, vehicles=10, rounds=3, seed=3)
-    simulated, _ = run_simulation(config)
-    networked = _launched(config, tmp_path, per_process=1)
+    simulated, _ = run_simulation(config, tmp_path / "simulated")
+    networked = _launched(config, tmp_path / "launched", per_process=1)
     assert sum(m["n_lost"] for m in simulated) > 0  # the case the metrics used to disagree on (train_loss)
     assert_same_metrics(networked, simulated)
+    # what became of every vehicle, and why: the same records (rounds.jsonl holds no wall-clock time)
+    assert (tmp_path / "launched" / "rounds.jsonl").read_text() == (tmp_path / "simulated" / "rounds.jsonl").read_text()
 
 
 def test_a_plug_in_algorithm_plans_the_same_over_the_network(tmp_path):

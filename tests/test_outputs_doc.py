@@ -1,5 +1,6 @@
-"""docs/outputs.md names every field a run writes to metrics.jsonl and summary.json, and no other."""
+"""docs/outputs.md names every field a run writes to metrics.jsonl, rounds.jsonl and summary.json, and no other."""
 
+import json
 import re
 from pathlib import Path
 
@@ -18,3 +19,5 @@ def test_every_output_field_is_documented_and_every_documented_field_exists(tmp_
     history, summary = run_simulation(blobs_config(rounds=2, seed=1), tmp_path)
     assert _documented("metrics.jsonl") == set(history[0])
     assert _documented("summary.json") == set(summary)
+    record = json.loads((tmp_path / "rounds.jsonl").read_text().splitlines()[0])
+    assert _documented("rounds.jsonl") == set(record)

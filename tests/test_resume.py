@@ -90,17 +90,19 @@ def _metrics(out) -> list[dict]:
 @pytest.mark.parametrize("kill_after", [2, 5])
 def test_a_killed_simulation_resumes_to_the_uninterrupted_run(tmp_path, kill_after):
     config, path = _config(tmp_path)
-    uninterrupted, _ = run_simulation(config)
+    uninterrupted, _ = run_simulation(config, tmp_path / "uninterrupted")
     out = tmp_path / "run"
     killed_at = _kill_after(_start(path, out), out, kill_after)
     assert killed_at < ROUNDS, "the run finished before it was killed"
-    with open(out / "metrics.jsonl", "a") as metrics:
-        metrics.write('{"round": 99, "test_acc')  # a line cut by the crash
+    for name in ("metrics.jsonl", "rounds.jsonl"):
+        with open(out / name, "a") as lines:
+            lines.write('{"round": 99, "test_acc')  # a line cut by the crash
     refused = run_cli("simulate", "--config", str(path), "--out", str(out), "--quiet")
     assert "already holds a run" in one_line_error(refused, ExitCode.OUTPUT_DIR) and "--resume" in refused.stderr
     resumed = run_cli("simulate", "--config", str(path), "--out", str(out), "--quiet", "--resume")
     assert resumed.returncode == 0, resumed.stderr
     assert_same_metrics(_metrics(out), uninterrupted)
+    assert (out / "rounds.jsonl").read_text() == (tmp_path / "uninterrupted" / "rounds.jsonl").read_text()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["rounds"] == ROUNDS and 0 < summary["resumed_from_round"] < ROUNDS
     assert summary["final_test_accuracy"] == pytest.approx(uninterrupted[-1]["test_accuracy"], abs=1e-6)

@@ -99,9 +99,9 @@ def _plan() -> RoundPlan:
 
 def test_without_a_trajectory_the_plan_is_delivered_as_planned():
     plan = _plan()
-    delivered, metrics = deliver(plan, None)
+    delivered, metrics, late = deliver(plan, None)
     assert delivered == plan
-    assert set(metrics) == set(MOBILITY_METRICS) and not any(metrics.values())
+    assert set(metrics) == set(MOBILITY_METRICS) and not any(metrics.values()) and late == {}
 
 
 def test_the_trajectory_sets_the_deadlines_and_counts_what_it_cost():
@@ -112,7 +112,7 @@ def test_the_trajectory_sets_the_deadlines_and_counts_what_it_cost():
         covered_s=np.array([60.0, 60.0, 60.0, 1.8]),
         pairs={(1, 0): 10.0, (2, 0): 1.9},
     )
-    delivered, metrics = deliver(_plan(), trajectory)
+    delivered, metrics, late = deliver(_plan(), trajectory)
     by_id = delivered.by_id()
     assert by_id[0].deadline_s == 60.0
     assert by_id[1].deadline_s == 3.0  # the head's collection deadline still caps it
@@ -120,6 +120,7 @@ def test_the_trajectory_sets_the_deadlines_and_counts_what_it_cost():
     assert by_id[3].deadline_s == 1.8
     assert metrics["n_lost_trajectory"] == 2
     assert metrics["n_lost_handover"] == 0
+    assert late == {2: "link", 3: "cell"}  # 3 left coverage altogether: no handover
     assert (metrics["n_vehicles_joined"], metrics["n_vehicles_left"]) == (1, 2)
 
 
@@ -130,17 +131,19 @@ def test_a_handover_mid_upload_loses_it_unless_the_old_cell_forwards_it():
         covered_s=np.array([30.0, 60.0, 60.0, 60.0]),
         pairs={(1, 0): 10.0, (2, 0): 10.0},
     )
-    _, dropped = deliver(_plan(), FakeTrajectory(**cells))
+    _, dropped, late = deliver(_plan(), FakeTrajectory(**cells))
     assert (dropped["n_lost_handover"], dropped["n_forwarded"], dropped["n_lost_trajectory"]) == (1, 0, 1)
-    forwarded_plan, forwarded = deliver(_plan(), FakeTrajectory(**cells, handover="forward"))
+    assert late == {0: "handover"}
+    forwarded_plan, forwarded, late = deliver(_plan(), FakeTrajectory(**cells, handover="forward"))
     head = forwarded_plan.by_id()[0]
     assert head.arrival_s == pytest.approx(4.01) and head.arrival_s <= head.deadline_s
     assert (forwarded["n_lost_handover"], forwarded["n_forwarded"], forwarded["n_lost_trajectory"]) == (0, 1, 0)
+    assert late == {}
 
 
 def test_the_round_deadline_still_caps_the_true_deadlines():
     trajectory = FakeTrajectory(
         in_cell_s=np.full(4, 60.0), covered_s=np.full(4, 60.0), pairs={(1, 0): 9.0, (2, 0): 9.0}, round_deadline_s=3.5
     )
-    delivered, _ = deliver(_plan(), trajectory)
+    delivered, _, _ = deliver(_plan(), trajectory)
     assert delivered.by_id()[0].deadline_s == 3.5 and delivered.by_id()[3].deadline_s == 3.5

@@ -42,12 +42,14 @@ TimeScale = Annotated[
     float | None,
     typer.Option(help="Also wait the emulated durations × this factor (1 = real time; sets network.time_scale)."),
 ]
-Out = Annotated[Path, typer.Option(help="Output directory: config.toml, metrics.jsonl, summary.json, checkpoint.npz.")]
+Out = Annotated[
+    Path, typer.Option(help="Output directory: config.toml, metrics.jsonl, rounds.jsonl, summary.json, checkpoint.npz.")
+]
 RunOut = Annotated[
     Path | None,
     typer.Option(
         "--out",
-        help="Output directory: config.toml, metrics.jsonl, summary.json, checkpoint.npz (default: a new "
+        help="Output directory: config.toml, metrics.jsonl, rounds.jsonl, summary.json, checkpoint.npz (default: a new "
         "runs/COMMAND-DATE-TIME, which runs/latest then links to; with --resume: the run runs/latest names).",
     ),
 ]

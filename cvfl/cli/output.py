@@ -37,4 +37,4 @@ def print_summary(summary: dict, out: Path, config: Config, title: str = "cvfl s
         {"degraded": describe(degraded, summary["rounds"])} if degraded["rounds"] else {}
     )
     print_key_values(f"{title} — summary", summary, header="metric", digits=4)
-    out_console.print(f"outputs in {out}/ (config.toml, metrics.jsonl, summary.json)")
+    out_console.print(f"outputs in {out}/ (config.toml, metrics.jsonl, rounds.jsonl, summary.json)")

@@ -12,6 +12,7 @@ told apart; a square town is square.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, cast
@@ -21,7 +22,9 @@ import numpy as np
 from cvfl.core.config import Config, load_config
 from cvfl.core.errors import ConfigError, CvflError
 from cvfl.report.run_plot import _metrics
+from cvfl.world.build import world_params
 from cvfl.world.mobility import FreewayParams, ParkingLotParams, lane_y_m
+from cvfl.world.sumo.setup import uses_sumo
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -75,14 +78,48 @@ def plot_round(directory: str | Path, round_number: int, out: str | Path) -> Pat
 
 
 def round_figure(directory: str | Path, round_number: int) -> Figure:
-    """Return the figure of :func:`plot_round`: the world rebuilt to round ``round_number`` (from 1) and its roles."""
-    from cvfl.world.build import make_world
-
+    """Return the figure of :func:`plot_round`: the fleet where the round's record (``rounds.jsonl``) puts it, and
+    its roles; a run from before ``rounds.jsonl`` has its world rebuilt to that round instead."""
     directory = Path(directory)
     rows = _metrics(directory)
     if not 1 <= round_number <= len(rows):
         raise CvflError(f"{directory} has rounds 1..{len(rows)}, not {round_number}")
     config = load_config(directory / "config.toml")
+    record = round_records(directory).get(round_number)
+    if record is not None and not uses_sumo(config):  # a SUMO scene draws the round's background traffic too
+        params = world_params(config)
+        scene = _emulated_scene(config, params.freeway, params.parking_lot)
+        x_m, y_m = (
+            np.array([np.nan if v is None else v for v in record[axis]], dtype=float) for axis in ("x_m", "y_m")
+        )
+    else:
+        scene, x_m, y_m = _rebuilt(config, rows, round_number)
+    metrics = rows[round_number - 1]
+    step5 = "; Step 5: raw updates" if metrics.get("clustering_round") else ""
+    title = (
+        f"{directory.name}: round {round_number} of {config.run.scenario} ({metrics['algorithm']}{step5}), "
+        f"{metrics['n_participants']} participants, {metrics['n_lost']} lost"
+    )
+    return draw_round(scene, x_m, y_m, metrics, title)
+
+
+def round_records(directory: Path) -> dict[int, dict]:
+    """Return the whole lines of the run's ``rounds.jsonl`` by round (none for a run from before it)."""
+    path = directory / "rounds.jsonl"
+    records: dict[int, dict] = {}
+    for line in path.read_text().splitlines() if path.is_file() else []:
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            break  # a line cut by a crash
+        records[int(record["round"])] = record
+    return records
+
+
+def _rebuilt(config: Config, rows: list[dict], round_number: int) -> tuple[Scene, np.ndarray, np.ndarray]:
+    """Return the scene and the fleet's positions of round ``round_number``, the world rebuilt and moved to it."""
+    from cvfl.world.build import make_world
+
     world = make_world(config)
     try:
         for index in range(round_number):  # the world counts rounds from 0 and moves by the previous round's length
@@ -93,13 +130,7 @@ def round_figure(directory: str | Path, round_number: int) -> Figure:
             scene = _emulated_scene(config, world.params.freeway, world.params.parking_lot)
     finally:
         world.close()
-    metrics = rows[round_number - 1]
-    step5 = "; Step 5: raw updates" if metrics.get("clustering_round") else ""
-    title = (
-        f"{directory.name}: round {round_number} of {config.run.scenario} ({metrics['algorithm']}{step5}), "
-        f"{metrics['n_participants']} participants, {metrics['n_lost']} lost"
-    )
-    return draw_round(scene, placement.x_m, placement.y_m, metrics, title)
+    return scene, placement.x_m, placement.y_m
 
 
 def draw_round(scene: Scene, x_m: np.ndarray, y_m: np.ndarray, metrics: dict, title: str) -> Figure:

@@ -13,7 +13,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from cvfl.rounds.messages import UPLOADING_ROLES, RoundPlan
+from cvfl.rounds.messages import UPLOADING_ROLES, RoundPlan, VehiclePlan
 from cvfl.rounds.timeline import on_time
 
 __all__ = ["MOBILITY_METRICS", "no_mobility_metrics", "deliver"]
@@ -36,8 +36,10 @@ def no_mobility_metrics() -> dict:
     return {name: (0 if name.startswith("n_") else 0.0) for name in MOBILITY_METRICS}
 
 
-def deliver(plan: RoundPlan, trajectory) -> tuple[RoundPlan, dict]:
-    """Return the plan with the trajectory's deadlines and the round's mobility metrics.
+def deliver(plan: RoundPlan, trajectory) -> tuple[RoundPlan, dict, dict[int, str]]:
+    """Return the plan with the trajectory's deadlines, the round's mobility metrics, and why the truth made
+    each update late that the estimates had on time (``"link"``: a member's V2V link broke first;
+    ``"handover"``: an uploader changed cell first; ``"cell"``: an uploader left coverage first).
 
     ``trajectory`` is a :class:`~cvfl.world.sumo.world.Trajectory` or None.
     An upload to the MEC must arrive while its vehicle is still in its cell
@@ -49,7 +51,7 @@ def deliver(plan: RoundPlan, trajectory) -> tuple[RoundPlan, dict]:
     ``n_lost_handover``).
     """
     if trajectory is None:
-        return plan, no_mobility_metrics()
+        return plan, no_mobility_metrics(), {}
     by_id = plan.by_id()
     members = [p for p in plan.vehicles if p.role == "member"]
     pair_s = (
@@ -59,7 +61,7 @@ def deliver(plan: RoundPlan, trajectory) -> tuple[RoundPlan, dict]:
     )
     link_s = {p.vehicle_id: float(t) for p, t in zip(members, pair_s)}
     cap_s = trajectory.round_deadline_s
-    delivered, lost_trajectory, lost_handover, forwarded = [], 0, 0, 0
+    delivered, late, forwarded = [], {}, 0
     for p in plan.vehicles:
         if p.role == "member":
             new = replace(p, deadline_s=min(link_s[p.vehicle_id], by_id[p.head_id].collect_deadline_s))
@@ -72,18 +74,31 @@ def deliver(plan: RoundPlan, trajectory) -> tuple[RoundPlan, dict]:
                 new = replace(p, arrival_s=p.arrival_s + delay_s, deadline_s=min(any_cell_s + delay_s, cap_s))
             else:
                 new = replace(p, deadline_s=min(cell_s, cap_s))
-                lost_handover += (
-                    cell_s < any_cell_s
-                    and not on_time(new.arrival_s, new.deadline_s)
-                    and on_time(p.arrival_s, min(any_cell_s, cap_s))
-                )
         else:
             new = p
-        lost_trajectory += on_time(p.arrival_s, p.deadline_s) and not on_time(new.arrival_s, new.deadline_s)
+        if on_time(p.arrival_s, p.deadline_s) and not on_time(new.arrival_s, new.deadline_s):
+            late[p.vehicle_id] = _why_late(p, trajectory, cap_s)
         delivered.append(new)
     metrics = (
         no_mobility_metrics()
         | trajectory.metrics
-        | {"n_lost_trajectory": int(lost_trajectory), "n_lost_handover": int(lost_handover), "n_forwarded": forwarded}
+        | {
+            "n_lost_trajectory": len(late),
+            "n_lost_handover": sum(cause == "handover" for cause in late.values()),
+            "n_forwarded": forwarded,
+        }
     )
-    return RoundPlan(plan.round_index, tuple(delivered)), {name: metrics[name] for name in MOBILITY_METRICS}
+    return RoundPlan(plan.round_index, tuple(delivered)), {name: metrics[name] for name in MOBILITY_METRICS}, late
+
+
+def _why_late(planned: VehiclePlan, trajectory, cap_s: float) -> str:
+    """Return why an update on time by the estimates is late on the trajectory (see :func:`deliver`)."""
+    if planned.role == "member":
+        return "link"
+    cell_s, any_cell_s = (
+        float(trajectory.in_cell_s[planned.vehicle_id]),
+        float(trajectory.covered_s[planned.vehicle_id]),
+    )
+    # changed cell first, while still covered: on time had it stayed in any cell
+    handed_over = cell_s < any_cell_s and on_time(planned.arrival_s, min(any_cell_s, cap_s))
+    return "handover" if handed_over else "cell"

@@ -27,6 +27,7 @@ from cvfl.learning.attacks import run_attackers
 from cvfl.rounds.algorithm import Algorithm, AlgorithmState, RoundContext
 from cvfl.rounds.delivery import deliver
 from cvfl.rounds.messages import Feedback, PlanInfo, RoundOutcome, RoundPlan
+from cvfl.rounds.record import round_record
 from cvfl.rounds.timeline import actual_training_s, capped_deadline_s
 from cvfl.server.checkpoint import Checkpoint, capture_rng_states, restore_rng_states, state_fields
 from cvfl.server.checkpoint_contents import check_contents
@@ -92,6 +93,7 @@ class RoundEngine:
         self.test_accuracy = test_accuracy
         self.reference = reference
         self.state = EngineState(algorithm.init(initial_params), np.zeros(config.run.vehicles))
+        self.record: dict = {}  # the last round's line of rounds.jsonl (cvfl.rounds.record)
 
     def run(self, on_round: Callable[[dict], None] | None = None, first_round: int = 1) -> list[dict]:
         """Return one metrics dict per round from ``first_round`` on, calling ``on_round`` after each."""
@@ -111,9 +113,9 @@ class RoundEngine:
         feedback, capped = bound_feedback(feedback, a.claim_cap, a.batch_floor)  # what the planner may believe
         context = self._context(round_index, feedback)
         plan, info = self.algorithm.plan(self.state.algorithm, context)
-        plan = with_weights(plan, {f.vehicle_id: f.num_samples for f in feedback})
+        estimated = with_weights(plan, {f.vehicle_id: f.num_samples for f in feedback})
         # planned on the estimates, delivered on the trajectory (SUMO worlds; unchanged otherwise)
-        plan, mobility = deliver(plan, self.world.trajectory(round_index - 1))
+        plan, mobility, late = deliver(estimated, self.world.trajectory(round_index - 1))
         outcome = self.fleet.execute(plan, self.state.versions)
         if self.reference is not None and outcome.received:  # the MEC's own update, its rule's trusted anchor
             wanted = {r.update.model_version for r in outcome.received}
@@ -122,6 +124,7 @@ class RoundEngine:
                 outcome, reference=self.reference(self.state.versions, wanted, round_index, median)
             )
         algorithm_state = self.algorithm.aggregate(self.state.algorithm, info, outcome)
+        started_s = sum(self.state.elapsed_history)  # the world's clock at the round's start
         self.state = EngineState(
             algorithm_state, self._aged(outcome), (*self.state.elapsed_history, self._round_duration(plan))
         )
@@ -130,6 +133,21 @@ class RoundEngine:
         metrics["capped_ids"] = list(capped)
         metrics["n_reporting"] = len(feedback)  # the vehicles this round could plan with (run status: decisions #133)
         metrics.update(mobility)
+        self.record = round_record(
+            round_index,
+            (context.world.x_m, context.world.y_m),
+            {f.vehicle_id for f in feedback},
+            estimated,
+            plan,
+            late,
+            outcome,
+            set(metrics["rejected_ids"]),
+            next_feedback,
+            clustering_round=info.clustering_round,
+            n_model_versions=len(self.state.versions),
+            emulated_start_s=round(float(started_s), 6),
+            emulated_seconds=round(self.state.elapsed_s, 6),
+        )
         self.state.algorithm = self.algorithm.observe(self.state.algorithm, metrics["local_accuracy_mean"])
         metrics["wall_seconds"] = time.perf_counter() - started
         return metrics, next_feedback

@@ -1,9 +1,9 @@
 """A run's output directory: held exclusively, checked writable up front, never left corrupt.
 
 ``config.toml`` and ``summary.json`` are replaced atomically; each line of
-``metrics.jsonl`` is one write, flushed and synced; a resumed run first cuts
-``metrics.jsonl`` back to the checkpointed rounds (a crash may have left a
-truncated or an extra line). An ``.lock`` file, locked with ``flock`` while the
+``metrics.jsonl`` and ``rounds.jsonl`` is one write, flushed and synced; a resumed run
+first cuts both back to the checkpointed rounds (a crash may have left a truncated or an
+extra line). An ``.lock`` file, locked with ``flock`` while the
 run writes, keeps a second server or simulation out and names the holder; the
 lock is taken before anything in the directory is changed, and ``cvfl launch``
 takes it before its server starts and hands it over (``--lock-fd``).
@@ -31,6 +31,7 @@ if TYPE_CHECKING:
 Mode = Literal["new", "resume", "force"]
 CHECKPOINT = "checkpoint.npz"  # cvfl.server.checkpoint's file, named here: checking a directory needs no torch
 OUTPUTS = ("metrics.jsonl", "summary.json", CHECKPOINT)  # what marks a directory as holding a run
+ROUNDS = "rounds.jsonl"  # what happened to every vehicle each round (cvfl.rounds.record)
 LOCK = ".lock"
 _LOCK_RETRY_S = 0.2  # another process's probe (cvfl status, check_outputs) holds a shared lock for microseconds
 
@@ -174,6 +175,7 @@ class RunOutputs:
         self.lock_fd = lock_fd  # the lock, already taken by a parent process (cvfl launch)
         self._lock: int | None = None
         self._metrics: TextIO | None = None
+        self._rounds: TextIO | None = None
         self.checkpoint: Checkpoint | None = None  # what a resumed run continues from
         self.previous_metrics: list[dict] = []  # the resumed run's rounds so far
 
@@ -183,6 +185,7 @@ class RunOutputs:
         try:
             self._apply_mode()
             self._metrics = open(self.directory / "metrics.jsonl", "a" if self.mode == "resume" else "w")
+            self._rounds = open(self.directory / ROUNDS, "a" if self.mode == "resume" else "w")
         except BaseException:
             self.close()
             raise
@@ -199,8 +202,9 @@ class RunOutputs:
                     f"nothing to resume in {self.directory}: no {CHECKPOINT} (start it without --resume)"
                 )
             self.previous_metrics = self._cut_metrics(self.checkpoint.round_index)
+            self._cut_rounds(self.checkpoint.round_index)
             return
-        for name in OUTPUTS:  # --force; a new run has none of them
+        for name in (*OUTPUTS, ROUNDS):  # --force; a new run has none of them
             (self.directory / name).unlink(missing_ok=True)
         # the run's config.toml from the start: never another run's beside this one's metrics
         if self.config is not None:
@@ -224,16 +228,35 @@ class RunOutputs:
         self.write_atomic("metrics.jsonl", "".join(json.dumps(m) + "\n" for m in kept))
         return kept
 
+    def _cut_rounds(self, rounds: int) -> None:
+        """Rewrite rounds.jsonl to hold its whole lines of the first ``rounds`` rounds (fewer: a run from before
+        rounds.jsonl, or a disk that filled, keeps what it has; a view shows the rounds it finds)."""
+        path = self.directory / ROUNDS
+        kept = []
+        for line in path.read_text().splitlines() if path.exists() else []:
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                break
+            if not isinstance(record, dict) or not isinstance(record.get("round"), int) or record["round"] > rounds:
+                break
+            kept.append(line + "\n")
+        self.write_atomic(ROUNDS, "".join(kept))
+
     def append_metrics(self, metrics: dict) -> None:
         """Write one round's metrics as one whole line, synced to disk."""
-        self._guard("metrics.jsonl", lambda: self._write_line(json.dumps(metrics) + "\n"))
+        self._guard("metrics.jsonl", lambda: self._write_line(self._metrics, json.dumps(metrics) + "\n"))
 
-    def _write_line(self, line: str) -> None:
-        if self._metrics is None:
-            raise RuntimeError(f"{self.directory}: metrics appended to run outputs that are not open (call open())")
-        self._metrics.write(line)
-        self._metrics.flush()
-        os.fsync(self._metrics.fileno())
+    def append_round(self, record: dict) -> None:
+        """Write one round's record (:func:`cvfl.rounds.record.round_record`) as one whole line, synced to disk."""
+        self._guard(ROUNDS, lambda: self._write_line(self._rounds, json.dumps(record, allow_nan=False) + "\n"))
+
+    def _write_line(self, file: TextIO | None, line: str) -> None:
+        if file is None:
+            raise RuntimeError(f"{self.directory}: a line appended to run outputs that are not open (call open())")
+        file.write(line)
+        file.flush()
+        os.fsync(file.fileno())
 
     def save_checkpoint(self, checkpoint: Checkpoint) -> None:
         from cvfl.server.checkpoint import save_checkpoint
@@ -270,9 +293,10 @@ class RunOutputs:
 
     def close(self) -> None:
         """Release the directory (idempotent)."""
-        if self._metrics is not None:
-            self._metrics.close()
-            self._metrics = None
+        for file in (self._metrics, self._rounds):
+            if file is not None:
+                file.close()
+        self._metrics = self._rounds = None
         if self._lock is not None:
             os.close(self._lock)  # the last descriptor of the lock closed releases the flock
             self._lock = None

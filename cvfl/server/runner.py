@@ -186,6 +186,7 @@ def run_engine(
     def record(metrics: dict) -> None:
         history.append(metrics)
         if outputs is not None:
+            outputs.append_round(engine.record)  # before its metrics: a round in metrics.jsonl has its record
             outputs.append_metrics(metrics)
             outputs.save_checkpoint(engine.checkpoint())
         if on_round is not None:

@@ -12,8 +12,16 @@ from cvfl.world.sumo.setup import make_sumo_world, uses_sumo
 
 def make_world(config: Config) -> World:
     """Return the emulated world the config describes (a SUMO-driven one for SUMO mobility)."""
+    params = world_params(config)
+    if uses_sumo(config):
+        return make_sumo_world(config, params)
+    return AnalyticWorld(params, config.run.vehicles, config.run.seed)
+
+
+def world_params(config: Config) -> WorldParams:
+    """Return the radio and geometry of the world the config describes (no world is built)."""
     sumo = uses_sumo(config)
-    params = WorldParams(
+    return WorldParams(
         scenario="freeway" if sumo else config.run.scenario,
         mobility="resample" if sumo else config.world.mobility,
         resource_blocks=config.radio.resource_blocks,
@@ -26,6 +34,3 @@ def make_world(config: Config) -> World:
         ),
         freeway=FreewayParams(road_length_m=config.world.road_length_m, bs_position_m=config.world.road_length_m / 2),
     )
-    if sumo:
-        return make_sumo_world(config, params)
-    return AnalyticWorld(params, config.run.vehicles, config.run.seed)
