@@ -4,7 +4,9 @@ The same :class:`~cvfl.server.engine.RoundEngine`, the same algorithm and the
 same :class:`~cvfl.vehicle.agent.VehicleAgent` run here as in the networked
 deployment, and a round is settled by the same function
 (:func:`cvfl.rounds.settlement.settle`); only the transport differs (direct
-calls instead of gRPC).
+calls instead of gRPC). With ``workers`` > 1 the vehicles' training and Step 1
+evaluations run in forked worker processes (:class:`~cvfl.vehicle.pool.WorkerPool`),
+bit for bit the same round.
 """
 
 from __future__ import annotations
@@ -25,36 +27,60 @@ from cvfl.server.engine import RoundEngine
 from cvfl.server.outputs import Mode, RunOutputs
 from cvfl.server.runner import RunSetup, build_engine, prepare_run, run_engine
 from cvfl.vehicle.agent import VehicleAgent
+from cvfl.vehicle.pool import WorkerPool
+
+
+def _evaluated(agent: VehicleAgent, model: torch.nn.Module, versions: Sequence[np.ndarray]) -> tuple:
+    """Step 1's work of one vehicle: (its accuracy, its loss) of every version on its local data."""
+    return agent.evaluate(model, versions), agent.losses(model, versions)
+
+
+def _trained(
+    agent: VehicleAgent, model: torch.nn.Module, versions: Sequence[np.ndarray], version: int, round_index: int
+) -> tuple:
+    """Step 4's work of one vehicle: its update and training loss from the version it was planned to train."""
+    return agent.train(model, versions[version], version, round_index)
 
 
 class LocalFleet:
-    """A fleet whose vehicles are :class:`VehicleAgent` objects in this process."""
+    """A fleet whose vehicles are :class:`VehicleAgent` objects in this process (their work, with a ``pool``, in its
+    forked workers)."""
 
-    def __init__(self, agents: Sequence[VehicleAgent], model: torch.nn.Module, algorithm: Algorithm) -> None:
+    def __init__(
+        self,
+        agents: Sequence[VehicleAgent],
+        model: torch.nn.Module,
+        algorithm: Algorithm,
+        pool: WorkerPool | None = None,
+    ) -> None:
         self.agents = list(agents)
         self.model = model  # one workspace model, loaded with each vehicle's parameters in turn
         self.algorithm = algorithm  # its head tier is what a cluster-head runs
+        self.pool = pool
+
+    def _run(self, job, versions: Sequence[np.ndarray], tasks: list[tuple[int, tuple]]) -> dict:
+        """Return {vehicle id: job's result} in this process or on the pool's workers."""
+        if self.pool is None:
+            return {v: job(self.agents[v], self.model, versions, *arguments) for v, arguments in tasks}
+        return self.pool.run(job, versions, tasks)
 
     def feedback(self, round_index: int, versions: Sequence[np.ndarray]) -> list[Feedback]:
+        scores = self._run(_evaluated, versions, [(a.vehicle_id, ()) for a in self.agents])
         return [
             Feedback(
                 vehicle_id=a.vehicle_id,
                 num_samples=a.num_samples,
                 label_histogram=a.label_histogram,
                 batch_seconds=a.batch_seconds,
-                preferences=a.evaluate(self.model, versions),
-                losses=a.losses(self.model, versions),
+                preferences=scores[a.vehicle_id][0],
+                losses=scores[a.vehicle_id][1],
             )
             for a in self.agents
         ]
 
     def execute(self, plan: RoundPlan, versions: Sequence[np.ndarray]) -> RoundOutcome:
-        trained = {
-            p.vehicle_id: self.agents[p.vehicle_id].train(
-                self.model, versions[p.model_version], p.model_version, plan.round_index
-            )
-            for p in plan.vehicles
-        }
+        tasks = [(p.vehicle_id, (p.model_version, plan.round_index)) for p in plan.vehicles]
+        trained = self._run(_trained, versions, tasks)
         by_id = plan.by_id()
         uploads = {}
         for p in plan.vehicles:
@@ -74,19 +100,22 @@ class LocalFleet:
         return settle(plan, uploads)
 
 
-def local_fleet(config: Config, setup: RunSetup) -> LocalFleet:
-    """Return the in-process fleet of ``setup``'s population."""
+def local_fleet(config: Config, setup: RunSetup, workers: int = 1) -> LocalFleet:
+    """Return the in-process fleet of ``setup``'s population; its vehicles' work on ``workers`` forked processes
+    when more than one (close its ``pool``)."""
     agents = [
         VehicleAgent(v, setup.task, config.training, config.run.seed, attack_of(config, v.vehicle_id))
         for v in setup.population.vehicles
     ]
-    return LocalFleet(agents, setup.model, setup.algorithm)
+    workers = min(workers, len(agents))
+    pool = WorkerPool(agents, setup.model, workers, config.training.threads) if workers > 1 else None
+    return LocalFleet(agents, setup.model, setup.algorithm, pool)
 
 
-def build_simulation(config: Config) -> tuple[RoundEngine, LocalFleet]:
+def build_simulation(config: Config, workers: int = 1) -> tuple[RoundEngine, LocalFleet]:
     """Return the engine and in-process fleet for ``config`` (everything seeded)."""
     setup = prepare_run(config)
-    fleet = local_fleet(config, setup)
+    fleet = local_fleet(config, setup, workers)
     return build_engine(config, setup, fleet), fleet
 
 
@@ -95,15 +124,26 @@ def run_simulation(
     out_dir: str | Path | None = None,
     on_round: Callable[[dict], None] | None = None,
     mode: Mode = "new",
+    workers: int = 1,
 ) -> tuple[list[dict], dict]:
     """Run ``config`` in-process; return (metrics per round, summary) and write them to ``out_dir``.
 
     ``mode``: ``"new"`` refuses a directory that holds a run, ``"resume"`` continues
-    it from its checkpoint, ``"force"`` starts over.
+    it from its checkpoint, ``"force"`` starts over. ``workers`` > 1: the vehicles
+    train and evaluate on that many forked processes (the same metrics, bit for bit).
     """
     if out_dir is None:
-        engine, _ = build_simulation(config)
-        return run_engine(engine, config, None, on_round)
+        return _run(config, None, on_round, workers)
     with RunOutputs(out_dir, mode, config) as outputs:  # taken before the data set is read: a busy --out fails at once
-        engine, _ = build_simulation(config)
+        return _run(config, outputs, on_round, workers)
+
+
+def _run(
+    config: Config, outputs: RunOutputs | None, on_round: Callable[[dict], None] | None, workers: int
+) -> tuple[list[dict], dict]:
+    engine, fleet = build_simulation(config, workers)
+    try:
         return run_engine(engine, config, outputs, on_round)
+    finally:
+        if fleet.pool is not None:
+            fleet.pool.close()

@@ -73,6 +73,7 @@ def simulate(
     resume: opt.Resume = False,
     force: opt.Force = False,
     fail_on_degraded: opt.FailOnDegraded = False,
+    workers: opt.Workers = None,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Run the CVFL process (or vanilla FL) in-process and write its metrics."""
@@ -94,6 +95,7 @@ def simulate(
         seed=seed,
     )
     from cvfl.simulation import run_simulation
+    from cvfl.vehicle.pool import default_workers
 
     label = run_label(cfg, f"{cfg.run.dataset}-{cfg.run.model}", *(["shift"] if cfg.run.shift else []))
     with _progress(quiet) as progress:
@@ -104,7 +106,7 @@ def simulate(
                 bar, advance=1, acc=f"{m['test_accuracy']:.3f}", heads=m["n_cluster_heads"], part=m["n_participants"]
             )
 
-        history, summary = run_simulation(cfg, out, on_round, mode=mode)
+        history, summary = run_simulation(cfg, out, on_round, mode=mode, workers=workers or default_workers())
     print_summary(summary, out, cfg)
     _refuse_if_degraded(summary, fail_on_degraded)
 

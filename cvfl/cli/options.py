@@ -45,6 +45,14 @@ TimeScale = Annotated[
 Out = Annotated[
     Path, typer.Option(help="Output directory: config.toml, metrics.jsonl, rounds.jsonl, summary.json, checkpoint.npz.")
 ]
+Workers = Annotated[
+    int | None,
+    typer.Option(
+        min=1,
+        help="Processes the vehicles' training and Step 1 evaluations run on, one torch thread each (default: the "
+        "machine's cores; the metrics are the same for every number).",
+    ),
+]
 RunOut = Annotated[
     Path | None,
     typer.Option(

@@ -1,0 +1,146 @@
+"""Many vehicles' local work on every core: worker processes that train and evaluate vehicles in parallel.
+
+A :class:`WorkerPool` forks ``workers`` processes from a process that holds the
+vehicles' agents and a workspace model; each worker inherits them (the data
+sets are shared read-only, copy-on-write) and runs one torch thread. A call
+hands out one vehicle at a time to whichever worker is free and returns the
+results by vehicle id, so what the caller does with them — the aggregation's
+order — is fixed by the plan, never by which worker finished first.
+
+A vehicle's work is a pure function of its agent, the parameters sent and the
+round (its batch order comes from its own seeded generator), so a round trained
+here is bit for bit the round trained in one process with one thread
+(``tests/test_workers.py``).
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import traceback
+from collections.abc import Callable, Iterable, Sequence
+from multiprocessing.connection import Connection, wait
+from typing import Any
+
+import numpy as np
+
+__all__ = ["WorkerPool", "default_workers"]
+
+# what a worker runs for one job: (agent, model, versions, *arguments) -> result
+Job = Callable[..., Any]
+
+
+def default_workers() -> int:
+    """Return the number of cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+class WorkerError(RuntimeError):
+    """A worker's job raised: the worker's traceback is the message."""
+
+
+class WorkerPool:
+    """``workers`` forked processes that run jobs on the agents they inherited (see the module docstring)."""
+
+    def __init__(self, agents: Sequence[Any], model: Any, workers: int, threads: int = 1) -> None:
+        if workers < 1:
+            raise ValueError(f"workers must be ≥ 1, got {workers}")
+        self._connections: list[Connection] = []
+        self._processes: list[multiprocessing.process.BaseProcess] = []
+        context = multiprocessing.get_context("fork")  # the agents and their data sets, inherited, never pickled
+        for _ in range(workers):
+            ours, theirs = context.Pipe()
+            process = context.Process(target=_serve, args=(theirs, agents, model, threads), daemon=True)
+            process.start()
+            theirs.close()
+            self._connections.append(ours)
+            self._processes.append(process)
+
+    @property
+    def workers(self) -> int:
+        return len(self._processes)
+
+    def run(self, job: Job, versions: Sequence[np.ndarray], tasks: Iterable[tuple[int, tuple]]) -> dict[int, Any]:
+        """Return {vehicle id: ``job(agent, model, versions, *arguments)``} for every (vehicle id, arguments) of
+        ``tasks``, run on the workers; the versions are sent to each worker once."""
+        pending = list(tasks)[::-1]
+        for connection in self._connections:
+            connection.send(("versions", list(versions)))
+        busy: dict[Any, int] = {}  # a worker's connection -> the vehicle it works on
+        results: dict[int, Any] = {}
+        for connection in self._connections:
+            if pending:
+                self._send(connection, job, pending.pop(), busy)
+        while busy:
+            for ready in wait(list(busy)):
+                connection = next(c for c in self._connections if c is ready)
+                vehicle_id = busy.pop(connection)
+                results[vehicle_id] = self._receive(connection)
+                if pending:
+                    self._send(connection, job, pending.pop(), busy)
+        return results
+
+    @staticmethod
+    def _send(connection: Connection, job: Job, task: tuple[int, tuple], busy: dict[Any, int]) -> None:
+        vehicle_id, arguments = task
+        connection.send(("job", job, vehicle_id, arguments))
+        busy[connection] = vehicle_id
+
+    def _receive(self, connection: Connection) -> Any:
+        try:
+            ok, value = connection.recv()
+        except EOFError:
+            self.close()
+            raise WorkerError("a training worker died (killed, or out of memory)") from None
+        if not ok:
+            self.close()
+            raise WorkerError(value)
+        return value
+
+    def close(self) -> None:
+        """Stop the workers (idempotent)."""
+        for connection in self._connections:
+            try:
+                connection.send(("stop",))
+            except (BrokenPipeError, OSError):
+                pass
+            connection.close()
+        for process in self._processes:
+            process.join(timeout=5)
+            if process.is_alive():
+                process.kill()
+                process.join()
+        self._connections, self._processes = [], []
+
+    def __enter__(self) -> WorkerPool:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _serve(connection: Connection, agents: Sequence[Any], model: Any, threads: int) -> None:
+    """A worker's loop: keep the round's versions, run each job on its vehicle's agent, send back the result."""
+    import signal
+
+    import torch
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it closes the pool
+    torch.set_num_threads(threads)
+    versions: list[np.ndarray] = []
+    while True:
+        try:
+            message = connection.recv()
+        except EOFError:
+            return  # the parent is gone
+        if message[0] == "stop":
+            return
+        if message[0] == "versions":
+            versions = message[1]
+            continue
+        _, job, vehicle_id, arguments = message
+        try:
+            reply = (True, job(agents[vehicle_id], model, versions, *arguments))
+        except BaseException:
+            reply = (False, traceback.format_exc())
+        connection.send(reply)
