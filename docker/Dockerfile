@@ -61,12 +61,15 @@ USER cvfl
 # 50051: the MEC server's gRPC port; 50052: a vehicle's V2V service (compose.yaml).
 EXPOSE 50051 50052
 
-# A TCP connect to CVFL_HEALTH_PORT on this container (the server's gRPC port by
-# default; compose sets a vehicle's V2V port); with CVFL_HEALTH_PORT empty, only a
-# check that the main process is alive (a vehicle on --v2v-listen port 0).
-ENV CVFL_HEALTH_PORT=50051
+# grpc.health.v1 Check of CVFL_HEALTH_SERVICE on the plaintext health port CVFL_HEALTH_PORT
+# of this container's loopback (--health-listen 127.0.0.1:50060, docs/ops.md): healthy when
+# SERVING. The server's default name, cvfl.v1.Mec/Join, is SERVING while vehicles may join
+# (compose's vehicles wait for it); compose sets a vehicle's "" (SERVING once it joined).
+# With CVFL_HEALTH_PORT empty, only a check that the main process is alive.
+ENV CVFL_HEALTH_PORT=50060 \
+    CVFL_HEALTH_SERVICE=cvfl.v1.Mec/Join
 HEALTHCHECK --interval=5s --timeout=3s --start-period=60s --retries=3 \
-    CMD ["python", "-c", "import os, socket; p = os.environ.get('CVFL_HEALTH_PORT', ''); socket.create_connection(('127.0.0.1', int(p)), 2).close() if p else os.kill(1, 0)"]
+    CMD ["python", "-c", "import os, sys; p = os.environ.get('CVFL_HEALTH_PORT', ''); sys.exit(os.kill(1, 0)) if not p else None; import grpc; from grpc_health.v1 import health_pb2 as h, health_pb2_grpc as g; r = g.HealthStub(grpc.insecure_channel('127.0.0.1:' + p)).Check(h.HealthCheckRequest(service=os.environ.get('CVFL_HEALTH_SERVICE', '')), timeout=2); sys.exit(r.status != h.HealthCheckResponse.SERVING)"]
 
 # One image, three entry points: compose.yaml runs `cvfl certs ...`, `cvfl-server ...` or `cvfl-vehicle ...`.
 CMD ["cvfl-server", "--help"]

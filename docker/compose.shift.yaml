@@ -13,7 +13,8 @@ services:
       --shift --vehicles ${VEHICLES:-10} --rounds ${ROUNDS:-10} --seed ${SEED:-1}
       --scenario ${SCENARIO:-freeway} --dataset ${DATASET:-fmnist} --model ${MODEL:-mlp}
       --algorithm ${ALGORITHM:-cvfl} --time-scale ${TIME_SCALE:-1}
-      --out /runs/${RUN_NAME:-shift} --force --log-level ${LOG_LEVEL:-INFO} ${TLS_ARGS:---tls-dir /pki} ${SERVER_ARGS:-}
+      --out /runs/${RUN_NAME:-shift} --force --log-level ${LOG_LEVEL:-INFO} ${TLS_ARGS:---tls-dir /pki}
+      --health-listen 127.0.0.1:50060 ${SERVER_ARGS:-}
 
 configs:
   cvfl-config:

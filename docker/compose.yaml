@@ -72,7 +72,8 @@ services:
       --vehicles ${VEHICLES:-10} --rounds ${ROUNDS:-10} --seed ${SEED:-1}
       --scenario ${SCENARIO:-freeway} --dataset ${DATASET:-fmnist} --model ${MODEL:-mlp}
       --algorithm ${ALGORITHM:-cvfl} --time-scale ${TIME_SCALE:-1}
-      --out /runs/${RUN_NAME:-demo} --force --log-level ${LOG_LEVEL:-INFO} ${TLS_ARGS:---tls-dir /pki} ${SERVER_ARGS:-}
+      --out /runs/${RUN_NAME:-demo} --force --log-level ${LOG_LEVEL:-INFO} ${TLS_ARGS:---tls-dir /pki}
+      --health-listen 127.0.0.1:50060 ${SERVER_ARGS:-}
     configs:
       - source: cvfl-config
         target: /etc/cvfl/config.toml
@@ -95,9 +96,11 @@ services:
     # exits. (With --insecure the server hands out the lowest free id at join.)
     command: >-
       cvfl-vehicle --server server:50051 --vehicle-id auto --v2v-listen 0.0.0.0:50052
-      --data-dir /data --log-level ${LOG_LEVEL:-INFO} ${TLS_ARGS:---tls-dir /pki} ${VEHICLE_ARGS:-}
+      --data-dir /data --log-level ${LOG_LEVEL:-INFO} ${TLS_ARGS:---tls-dir /pki}
+      --health-listen 127.0.0.1:50060 ${VEHICLE_ARGS:-}
     environment:
-      CVFL_HEALTH_PORT: "50052"  # the image's HEALTHCHECK connects to the V2V service
+      CVFL_HEALTH_PORT: "50060"  # the image's HEALTHCHECK asks the vehicle's plaintext health port (loopback)
+      CVFL_HEALTH_SERVICE: ""  # the vehicle as a whole: SERVING once it joined the run
     volumes:
       - *dataset
       - pki:/pki:ro
@@ -128,7 +131,7 @@ services:
       cvfl-vehicle --server ${CVFL_SERVER:-127.0.0.1:50051} --vehicle-id auto --v2v-listen 0.0.0.0:0
       --data-dir /data --log-level ${LOG_LEVEL:-INFO} ${TLS_ARGS:---tls-dir /pki} ${VEHICLE_ARGS:-}
     environment:
-      CVFL_HEALTH_PORT: ""  # V2V port unknown in advance: the HEALTHCHECK checks the process
+      CVFL_HEALTH_PORT: ""  # replicas share the host's network (one port each): the HEALTHCHECK checks the process
     volumes:
       - *dataset
       - vehicle-pki:/pki:ro

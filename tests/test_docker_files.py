@@ -14,7 +14,6 @@ import os
 import re
 import shlex
 import shutil
-import socket
 import subprocess
 import sys
 import zipfile
@@ -31,6 +30,7 @@ else:
 
 from cvfl.cli import options as opt
 from cvfl.learning.datasets import DEBIAN_FASHION_MNIST_DIR
+from cvfl.transport.probes import MEC, MEC_JOIN, SERVING, Health, serve_health
 from tests.cli_argv import parse_cli
 
 yaml = pytest.importorskip("yaml", reason="PyYAML parses the compose files (pip install pyyaml)")
@@ -257,7 +257,11 @@ def resolve_server_config(params: dict, model: dict, tmp_path: Path):
         "tls_crl",
         "insecure",
         "fail_on_degraded",
-    )  # where and how it serves, and how it exits
+        "metrics_listen",
+        "health_listen",
+        "reflection",
+        "linger_s",
+    )  # where and how it serves, what it shows an operator, and how it exits
     options = {k: v for k, v in params.items() if k not in not_config}
     # the data set is mounted at --data-dir in the container; here the host's copy stands in
     data_dir = DEBIAN_FASHION_MNIST_DIR if DEBIAN_FASHION_MNIST_DIR.is_dir() else None
@@ -317,11 +321,14 @@ def test_addresses_ports_and_mounts_agree_across_services_and_the_image():
     v2v_port = int(vehicle_params["v2v_listen"].rsplit(":", 1)[1])
     assert vehicle_params["v2v_listen"].startswith("0.0.0.0:") and vehicle_params["v2v_advertise"] is None
     assert remote_params["v2v_listen"] == "0.0.0.0:0" and remote.get("network_mode") == "host"
-    # the image's HEALTHCHECK probes the port each service serves
-    assert vehicle["environment"]["CVFL_HEALTH_PORT"] == str(v2v_port)
-    assert remote["environment"]["CVFL_HEALTH_PORT"] == ""
+    # the image's HEALTHCHECK asks each service's plaintext health port, on the container's own loopback: the
+    # server's readiness name (SERVING while vehicles may join), a vehicle's as a whole (SERVING once it joined)
     image_env = dict(kv.split("=", 1) for keyword, args in dockerfile() if keyword == "ENV" for kv in shlex.split(args))
-    assert image_env["CVFL_HEALTH_PORT"] == str(listen_port)
+    for params, env in ((server_params, image_env), (vehicle_params, vehicle["environment"])):
+        host, port = params["health_listen"].rsplit(":", 1)
+        assert host == "127.0.0.1" and env["CVFL_HEALTH_PORT"] == port
+    assert image_env["CVFL_HEALTH_SERVICE"] == MEC_JOIN and vehicle["environment"]["CVFL_HEALTH_SERVICE"] == ""
+    assert remote["environment"]["CVFL_HEALTH_PORT"] == "" and remote_params["health_listen"] is None
     exposed = {int(p) for keyword, args in dockerfile() if keyword == "EXPOSE" for p in args.split()}
     assert exposed == {listen_port, v2v_port}
     # the data set read-only where --data-dir points; results in the named volume; config mounted read-only
@@ -612,20 +619,23 @@ def _healthcheck_code() -> str:
     return argv[2]
 
 
-@pytest.mark.slow  # runs the check three times
-def test_dockerfile_healthcheck_connects_to_the_port_or_checks_the_process():
+@pytest.mark.slow  # runs the check five times
+def test_dockerfile_healthcheck_asks_grpc_health_on_the_port_or_checks_the_process():
     code = _healthcheck_code()
 
-    def check(port: str) -> int:
-        return subprocess.run(
-            [sys.executable, "-c", code], env={**os.environ, "CVFL_HEALTH_PORT": port}, capture_output=True
-        ).returncode
+    def check(port: str, service: str = MEC_JOIN) -> int:
+        env = {**os.environ, "CVFL_HEALTH_PORT": port, "CVFL_HEALTH_SERVICE": service}
+        return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, timeout=60).returncode
 
-    with socket.socket() as listening:
-        listening.bind(("127.0.0.1", 0))
-        listening.listen()
-        port = listening.getsockname()[1]
+    health = Health([MEC, MEC_JOIN])  # what cvfl-server --health-listen answers
+    server, port = serve_health(health, "127.0.0.1:0")
+    try:
+        assert check(str(port)) != 0  # NOT_SERVING: not healthy
+        health.set(SERVING, [MEC_JOIN])
         assert check(str(port)) == 0
+        assert check(str(port), "") != 0  # the run has not started: "" is NOT_SERVING still
+    finally:
+        server.stop(None)
     assert check(str(port)) != 0  # nothing listens any more
     assert check("") == 0  # process check only
 

@@ -31,6 +31,7 @@ from cvfl.cli import options as opt
 from cvfl.core.errors import ExitCode
 from cvfl.learning.datasets import DEBIAN_FASHION_MNIST_DIR
 from cvfl.transport import pki as pki_lib
+from cvfl.transport.probes import MEC_JOIN
 from tests.cli_argv import SCRIPTS, parse_cli
 
 yaml = pytest.importorskip("yaml", reason="PyYAML parses the manifests (pip install pyyaml)")
@@ -290,8 +291,8 @@ def test_every_volume_mount_claim_config_map_secret_and_port_a_pod_names_exists(
                 assert volume["hostPath"] == {"path": str(DEBIAN_FASHION_MNIST_DIR), "type": "Directory"}
         for box in boxes:
             ports = {p["name"]: p["containerPort"] for p in box.get("ports", [])}
-            probe = box.get("readinessProbe", {}).get("tcpSocket", {}).get("port")
-            assert probe is None or probe in ports, f"{name}: probe port {probe}"
+            probe = box.get("readinessProbe", {}).get("grpc", {}).get("port")  # the kubelet's grpc.health.v1
+            assert probe is None or probe == ports.get("health"), f"{name}: probe port {probe}"
             for target, mount in mounts(pod, box).items():
                 # written: the server's results, and the vehicle's own /pki by the init container that fills it
                 writable = (box["name"], target) in {("server", "/runs"), ("pki", "/pki")}
@@ -320,6 +321,16 @@ def test_service_ports_are_the_ports_the_programs_listen_on(overlay, tmp_path):
     vehicle_ports = {p["name"]: p["containerPort"] for p in container(vehicles, "vehicle")["ports"]}
     assert int(vehicle["v2v_listen"].rsplit(":", 1)[1]) == vehicle_ports[v2v["targetPort"]] == v2v["port"]
     assert vehicle["v2v_advertise"] == f"10.244.0.9:{v2v['port']}"
+    # the kubelet probes each program's plaintext health port (it speaks no TLS), on the pod's address: the
+    # server's readiness name (SERVING while vehicles may join: the Service routes them meanwhile), a vehicle's ""
+    for workload, params, service in (
+        (mec, parse_cli(argv), MEC_JOIN),
+        (vehicles, vehicle, None),
+    ):
+        box = container(workload, workload["metadata"]["labels"]["app.kubernetes.io/component"])
+        probe = box["readinessProbe"]["grpc"]
+        assert params["health_listen"] == f"0.0.0.0:{probe['port']}" and probe.get("service") == service
+        assert {"health": probe["port"]}.items() <= {p["name"]: p["containerPort"] for p in box["ports"]}.items()
     # the image's EXPOSE names both ports
     exposed = set(re.search(r"^EXPOSE (.*)$", (ROOT / "docker" / "Dockerfile").read_text(), re.M)[1].split())
     assert exposed == {str(listen_port), str(v2v["port"])}

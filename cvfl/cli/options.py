@@ -85,6 +85,19 @@ Insecure = Annotated[
 
 
 # --tls-dir, --tls-ca, --tls-cert, --tls-key, --tls-crl, --insecure: tls_material's first six arguments
+MetricsListen = Annotated[
+    str | None,
+    typer.Option(
+        help="Serve Prometheus metrics over HTTP on HOST:PORT (/metrics, GET only; PORT alone: loopback; docs/ops.md)."
+    ),
+]
+HealthListen = Annotated[
+    str | None,
+    typer.Option(
+        help="Also answer grpc.health.v1 Check in plaintext on HOST:PORT, and nothing else there (Kubernetes' "
+        "grpc probe, Docker's HEALTHCHECK; docs/ops.md)."
+    ),
+]
 TlsOptions = tuple[Path | None, Path | None, Path | None, Path | None, Path | None, bool]
 
 

@@ -13,6 +13,7 @@ import math
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import typer
@@ -56,6 +57,19 @@ def serve(
     insecure: opt.Insecure = False,
     fail_on_degraded: opt.FailOnDegraded = False,
     events: bool = typer.Option(False, help="Print one JSON line per event on stdout (for cvfl launch)."),
+    metrics_listen: opt.MetricsListen = None,
+    health_listen: opt.HealthListen = None,
+    reflection: bool = typer.Option(
+        True, "--reflection/--no-reflection", help="Serve gRPC server reflection (grpcurl list; docs/ops.md)."
+    ),
+    linger_s: float = typer.Option(
+        0.0,
+        "--linger-s",
+        min=0.0,
+        max=3600.0,
+        help="After the run, keep answering health (NOT_SERVING) and metrics this many seconds before exiting, "
+        "so that a scraper sees the last round.",
+    ),
     log_level: str = typer.Option("WARNING", help="Python logging level."),
     lock_fd: int | None = typer.Option(
         None, "--lock-fd", hidden=True, help="The lock of --out, taken already: cvfl launch hands it over."
@@ -94,21 +108,43 @@ def serve(
         locate_dataset(cfg.run.dataset, cfg.run.data_dir or None)
     # --out first: a directory in use, read-only or holding a run fails before anyone joins
     with RunOutputs(out, mode, cfg, "cvfl-server", lock_fd) as outputs:
-        summary = _serve(cfg, listen, outputs, events, tls)
+        summary = _serve(cfg, listen, outputs, events, tls, Ops(metrics_listen, health_listen, reflection, linger_s))
     if fail_on_degraded:
         from cvfl.server.degradation import refuse_degraded
 
         refuse_degraded(summary)
 
 
-def _serve(cfg, listen: str, outputs, events: bool, tls) -> dict:
+@dataclass(frozen=True)
+class Ops:
+    """What the operator asked to see of the run: metrics, a plaintext health port, reflection, a last window."""
+
+    metrics_listen: str | None = None
+    health_listen: str | None = None
+    reflection: bool = True
+    linger_s: float = 0.0
+
+
+def _serve(cfg, listen: str, outputs, events: bool, tls, ops: Ops) -> dict:
     """Return the summary of the run served on ``listen``, once its last round is done."""
     from cvfl.server.degradation import describe
+    from cvfl.server.monitor import RunMonitor
     from cvfl.server.runner import build_engine, prepare_run, run_engine
     from cvfl.server.service import RemoteFleet
     from cvfl.server.service import serve as start
     from cvfl.transport.guard import Gate
+    from cvfl.transport.probes import (
+        MEC,
+        MEC_JOIN,
+        NOT_SERVING,
+        SERVING,
+        Health,
+        ProbeGate,
+        probe_handlers,
+        serve_health,
+    )
     from cvfl.transport.revocation import RevocationWatch, reload_on_sighup
+    from cvfl.transport.telemetry import Telemetry
 
     log = logging.getLogger("cvfl.server")
     quorum = max(1, math.ceil(cfg.network.quorum * cfg.run.vehicles - 1e-9))
@@ -148,7 +184,23 @@ def _serve(cfg, listen: str, outputs, events: bool, tls) -> dict:
     engine = build_engine(cfg, setup, fleet)
     if outputs.checkpoint is not None:
         engine.check(outputs.checkpoint)  # a checkpoint that does not fit this run is refused before anyone joins
-    server, port = start(fleet, listen, cfg.network.max_message_bytes, tls)
+    # grpc.health.v1: "" and cvfl.v1.Mec while the rounds run; cvfl.v1.Mec/Join while vehicles may join (readiness)
+    health = Health([MEC, MEC_JOIN])
+    probes = ProbeGate(tls is not None, lambda: fleet.gate.revoked, cfg.network.first_message_s)
+    telemetry = Telemetry() if ops.metrics_listen else None
+    monitor = RunMonitor(telemetry, fleet.live_sessions) if telemetry is not None else None
+    server, port = start(
+        fleet,
+        listen,
+        cfg.network.max_message_bytes,
+        tls,
+        probe_handlers(health, [MEC], probes, reflection=ops.reflection),
+        [telemetry.interceptor()] if telemetry is not None else [],
+    )
+    health.set(SERVING, [MEC_JOIN])
+    health_listen = ops.health_listen
+    health_server = serve_health(health, health_listen) if health_listen else None
+    endpoint = telemetry.serve(ops.metrics_listen) if telemetry is not None and ops.metrics_listen else None
     if watch is not None:
         reload_on_sighup(watch.start())
     else:
@@ -158,6 +210,11 @@ def _serve(cfg, listen: str, outputs, events: bool, tls) -> dict:
         {"event": "listening", "address": f"{host}:{port}"},
         f"cvfl-server listening on {host}:{port}; waiting for {cfg.run.vehicles} vehicles",
     )
+    if endpoint is not None:
+        emit({"event": "metrics", "address": endpoint.address}, f"metrics on http://{endpoint.address}/metrics")
+    if health_server is not None and health_listen:
+        health_address = f"{health_listen.rsplit(':', 1)[0]}:{health_server[1]}"
+        emit({"event": "health", "address": health_address}, f"plaintext health check on {health_address}")
     try:
         joined = fleet.wait_for_vehicles(cfg.run.vehicles, cfg.network.join_timeout_s)
         if len(joined) < quorum:
@@ -176,6 +233,17 @@ def _serve(cfg, listen: str, outputs, events: bool, tls) -> dict:
             {"event": "started", "vehicles": len(joined)},
             f"{len(joined)} of {cfg.run.vehicles} vehicles connected; starting",
         )
+        health.set(SERVING, ["", MEC])
+
+        def on_round(m: dict) -> None:
+            if monitor is not None:
+                monitor.record(m)
+            emit(
+                {"event": "round", "metrics": m},
+                f"round {m['round']}/{cfg.run.rounds}: test_accuracy {m['test_accuracy']:.4f}, "
+                f"heads {m['n_cluster_heads']}, participants {m['n_participants']}, lost {m['n_lost']}",
+            )
+
         history, summary = run_engine(
             engine,
             cfg,
@@ -183,11 +251,7 @@ def _serve(cfg, listen: str, outputs, events: bool, tls) -> dict:
             started=started,
             vehicles_joined=len(joined),
             vehicles_lost=fleet.vehicles_lost,
-            on_round=lambda m: emit(
-                {"event": "round", "metrics": m},
-                f"round {m['round']}/{cfg.run.rounds}: test_accuracy {m['test_accuracy']:.4f}, heads {m['n_cluster_heads']}, "
-                f"participants {m['n_participants']}, lost {m['n_lost']}",
-            ),
+            on_round=on_round,
         )
         if summary["status"] == "degraded":
             log.warning("the run ended degraded: %s", describe(summary["degraded"], summary["rounds"]))
@@ -195,10 +259,19 @@ def _serve(cfg, listen: str, outputs, events: bool, tls) -> dict:
             {"event": "done", "summary": summary},
             f"done ({summary['status']}): final test_accuracy {summary['final_test_accuracy']:.4f}; outputs in {out}/",
         )
+        health.set(NOT_SERVING)
+        if ops.linger_s > 0:  # the fleet stays connected: every process's metrics are final and still served
+            log.info("lingering %g s (--linger-s): health NOT_SERVING, metrics final", ops.linger_s)
+            time.sleep(ops.linger_s)
         return summary
     finally:
+        health.set(NOT_SERVING)
         fleet.shutdown()
         server.stop(grace=2.0)
+        if health_server is not None:
+            health_server[0].stop(grace=None)
+        if endpoint is not None:
+            endpoint.close()
         log.info(memory_line("server"))
 
 

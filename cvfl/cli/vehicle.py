@@ -9,6 +9,8 @@ os.environ.setdefault("GRPC_VERBOSITY", "NONE")
 
 import logging
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import grpc
 import typer
@@ -58,6 +60,8 @@ def run(
         None, help=f"Make this vehicle malicious whatever the config says: {' | '.join(ATTACKS)} (demos, tests)."
     ),
     attack_scale: float | None = typer.Option(None, help="The attack's s (default: the config's attack.scale)."),
+    metrics_listen: opt.MetricsListen = None,
+    health_listen: opt.HealthListen = None,
     log_level: str | None = typer.Option(
         None,
         help="Python logging level (default: WARNING, and INFO for the lines saying that a vehicle joined, "
@@ -87,6 +91,8 @@ def run(
     if (vehicle_id is None) == (vehicle_ids is None):
         raise CvflError("give --vehicle-id ID (one vehicle) or --vehicle-ids 0-99 (many in this process), not both")
     tls_options: opt.TlsOptions = (tls_dir, tls_ca, tls_cert, tls_key, tls_crl, insecure)
+    if health_listen is not None and vehicle_ids is not None:
+        raise CvflError("--health-listen answers for one vehicle: not with --vehicle-ids (probe each V2V port)")
     common = dict(
         server=server,
         v2v_listen=v2v_listen,
@@ -96,10 +102,41 @@ def run(
         allow_algorithms=allow_algorithm or (),
         attack=(attack, attack_scale),
     )
-    if vehicle_ids is not None:
-        _run_host(vehicle_ids, tls_options, common)
-    elif vehicle_id is not None:  # one of the two, checked above
-        _run_one(vehicle_id, tls_options, common)
+    with ops_endpoints(metrics_listen, health_listen) as ops:
+        common |= ops
+        if vehicle_ids is not None:
+            _run_host(vehicle_ids, tls_options, common)
+        elif vehicle_id is not None:  # one of the two, checked above
+            _run_one(vehicle_id, tls_options, common)
+
+
+@contextmanager
+def ops_endpoints(metrics_listen: str | None, health_listen: str | None) -> Iterator[dict]:
+    """Serve the process's metrics and its plaintext health port while the block runs; yield the VehicleProcess
+    arguments that feed them (docs/ops.md)."""
+    from cvfl.transport.probes import V2V, Health, serve_health
+    from cvfl.transport.telemetry import Telemetry
+    from cvfl.vehicle.monitor import VehicleMonitor
+
+    log = logging.getLogger("cvfl.vehicle")
+    ops: dict = {}
+    endpoint = health_server = None
+    try:
+        if metrics_listen is not None:
+            telemetry = Telemetry()
+            ops |= {"telemetry": telemetry, "monitor": VehicleMonitor(telemetry)}
+            endpoint = telemetry.serve(metrics_listen)
+            log.warning("metrics on http://%s/metrics", endpoint.address)
+        if health_listen is not None:
+            ops["health"] = Health([V2V])
+            health_server, port = serve_health(ops["health"], health_listen)
+            log.warning("plaintext health (grpc.health.v1 Check) on %s:%d", health_listen.rsplit(":", 1)[0], port)
+        yield ops
+    finally:
+        if health_server is not None:
+            health_server.stop(grace=None)
+        if endpoint is not None:
+            endpoint.close()
 
 
 def _run_one(vehicle_id: str, tls_options: opt.TlsOptions, common: dict) -> None:

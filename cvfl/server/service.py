@@ -455,6 +455,10 @@ class RemoteFleet:
             self._cond.wait_for(lambda: len(self._live) >= count, timeout=timeout_s)
             return self._connected()
 
+    def live_sessions(self) -> int:
+        """Return how many vehicles' sessions are connected now."""
+        return len(self._live)
+
     def vehicles_lost(self) -> int:
         """Return how many joined vehicles are not connected now (died, or went away, and did not come back)."""
         with self._cond:
@@ -611,7 +615,14 @@ def peer_host(peer: str) -> str:
     return address.rsplit(":", 1)[0]
 
 
-def serve(fleet: RemoteFleet, listen: str, max_message_bytes: int, tls: Tls | None = None) -> tuple[AsyncServer, int]:
+def serve(
+    fleet: RemoteFleet,
+    listen: str,
+    max_message_bytes: int,
+    tls: Tls | None = None,
+    extra_handlers: Sequence[grpc.GenericRpcHandler] = (),
+    interceptors: Sequence[grpc.aio.ServerInterceptor] = (),
+) -> tuple[AsyncServer, int]:
     """Start the MEC service on ``listen`` (port 0 = any free port, over mTLS with ``tls``); return it and the port.
 
     It serves on this process's asyncio loop (:mod:`cvfl.transport.aio`): an open stream
@@ -620,7 +631,9 @@ def serve(fleet: RemoteFleet, listen: str, max_message_bytes: int, tls: Tls | No
     there is no pool of gRPC's own (``maximum_concurrent_rpcs``), which counted refused and
     unjudged calls too, so that any caller could fill it. It accepts at most
     :func:`~cvfl.transport.guard.fleet_connections` connections of the fleet's size. CvflError
-    when the port is taken (one server per port).
+    when the port is taken (one server per port). ``extra_handlers`` serve beside it (health, reflection:
+    :mod:`cvfl.transport.probes`), every call passing ``interceptors`` (metrics).
     """
     connections = fleet_connections(fleet.max_vehicles)
-    return aio.serve(fleet.handlers(), listen, server_options(max_message_bytes, connections, fleet.limits), tls)
+    options = server_options(max_message_bytes, connections, fleet.limits)
+    return aio.serve([*fleet.handlers(), *extra_handlers], listen, options, tls, interceptors=interceptors)

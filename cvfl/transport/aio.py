@@ -104,9 +104,18 @@ class AsyncServer:
     :meth:`stop` returns once the server has stopped.
     """
 
-    def __init__(self, options: Sequence[tuple[str, Any]], maximum_concurrent_rpcs: int | None = None) -> None:
+    def __init__(
+        self,
+        options: Sequence[tuple[str, Any]],
+        maximum_concurrent_rpcs: int | None = None,
+        interceptors: Sequence[grpc.aio.ServerInterceptor] = (),
+    ) -> None:
         async def make() -> grpc.aio.Server:
-            return grpc.aio.server(options=list(options), maximum_concurrent_rpcs=maximum_concurrent_rpcs)
+            return grpc.aio.server(
+                options=list(options),
+                maximum_concurrent_rpcs=maximum_concurrent_rpcs,
+                interceptors=list(interceptors) or None,
+            )
 
         self._server: grpc.aio.Server = run(make())
 
@@ -131,9 +140,11 @@ def serve(
     options: Sequence[tuple[str, Any]],
     tls: Tls | None = None,
     maximum_concurrent_rpcs: int | None = None,
+    interceptors: Sequence[grpc.aio.ServerInterceptor] = (),
 ) -> tuple[AsyncServer, int]:
-    """Start an :class:`AsyncServer` with ``handlers`` on ``listen``; return it and its port."""
-    server = AsyncServer(options, maximum_concurrent_rpcs)
+    """Start an :class:`AsyncServer` with ``handlers`` on ``listen`` (calls passing ``interceptors``); return it and
+    its port."""
+    server = AsyncServer(options, maximum_concurrent_rpcs, interceptors)
     port = server.bind(listen, tls)
     server.add_handlers(handlers)
     server.start()

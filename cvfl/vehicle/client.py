@@ -21,12 +21,15 @@ from cvfl.core.memory import memory_line
 from cvfl.transport import aio
 from cvfl.transport.bounds import Limits, quoted, run_limits
 from cvfl.transport.guard import Gate, fleet_connections, in_fleet
+from cvfl.transport.probes import NOT_SERVING, SERVING, V2V, Health, ProbeGate, probe_handlers
+from cvfl.transport.telemetry import Telemetry
 from cvfl.transport.tls import Tls, bind, open_aio_channel, refused_certificate
 from cvfl.transport.wire import PROTOCOL_VERSION, channel_options, received, server_options
 from cvfl.v1 import cvfl_pb2 as pb
 from cvfl.v1 import cvfl_pb2_grpc as rpc
 from cvfl.vehicle.allowed import check_code
 from cvfl.vehicle.host import SharedData
+from cvfl.vehicle.monitor import VehicleMonitor
 from cvfl.vehicle.round_log import RoundLog
 from cvfl.vehicle.session import MAX_BYTES, TRANSIENT, VehicleSession
 from cvfl.vehicle.v2v import HeadService
@@ -84,6 +87,9 @@ class VehicleProcess:
         report_memory: bool = True,
         round_log: RoundLog | None = None,
         revoked: frozenset[int] = frozenset(),
+        telemetry: Telemetry | None = None,
+        monitor: VehicleMonitor | None = None,
+        health: Health | None = None,
     ) -> None:
         self.server_address = server
         self.vehicle_id = vehicle_id
@@ -99,6 +105,10 @@ class VehicleProcess:
         self.head_gate: Gate | None = None
         self.revoked = revoked  # the CA's revocation list as read so far (a head's gate refuses them)
         self.round_log = round_log or RoundLog()
+        self.telemetry = telemetry  # the process's metrics (--metrics-listen): its V2V calls, its rounds
+        self.monitor = monitor  # its rounds and updates, in that registry (one for a host's vehicles)
+        # grpc.health.v1 of its V2V service: SERVING from the join to the run's end (also --health-listen's)
+        self.health = health or Health([V2V])
 
     def run(self) -> None:
         """Serve until the server says SHUTDOWN, or raise CvflError (or the RpcError of :func:`server_refusal`) when it
@@ -111,7 +121,10 @@ class VehicleProcess:
         mec = rpc.MecStub(channel)
         # The V2V port is bound before joining (its address is announced at join) and serves once we know who we are.
         # sized before the run's configuration is known (it comes with the join): by the calls a head admits
-        v2v = grpc.aio.server(options=server_options(MAX_BYTES, fleet_connections(V2V_CALLS)))
+        v2v = grpc.aio.server(
+            options=server_options(MAX_BYTES, fleet_connections(V2V_CALLS)),
+            interceptors=[self.telemetry.interceptor()] if self.telemetry is not None else None,
+        )
         session: VehicleSession | None = None
         try:
             port = bind(v2v, self.v2v_listen, self.tls)
@@ -149,7 +162,8 @@ class VehicleProcess:
                 gate=self.head_gate,
                 limits=run_limits(config, num_parameters),
             )
-            v2v.add_generic_rpc_handlers(tuple(head.handlers()))
+            probes = ProbeGate(self.tls is not None, lambda: self.head_gate.revoked if self.head_gate else frozenset())
+            v2v.add_generic_rpc_handlers((*head.handlers(), *probe_handlers(self.health, [V2V], probes)))
             await v2v.start()
             # loading the data set and building the model take seconds: on the compute thread, not the loop
             session = await self.shared.compute.run(
@@ -164,8 +178,10 @@ class VehicleProcess:
                     self.shared,
                     reply.config_toml,
                     self.round_log,
+                    self.monitor,
                 )
             )
+            self.health.set(SERVING)
             self.round_log.joined(vehicle_id, self.server_address, address, session.agent.num_samples)
             while not await session.follow():
                 log.warning(
@@ -188,6 +204,7 @@ class VehicleProcess:
                     )
                 log.warning("vehicle %d rejoined the run", vehicle_id)
         finally:
+            self.health.set(NOT_SERVING)
             if session is not None:
                 self.round_log.finished(session.vehicle_id)
                 await session.close()

@@ -27,6 +27,7 @@ from cvfl.v1 import cvfl_pb2 as pb
 from cvfl.v1 import cvfl_pb2_grpc as rpc
 from cvfl.vehicle.agent import VehicleAgent
 from cvfl.vehicle.host import SharedData
+from cvfl.vehicle.monitor import VehicleMonitor
 from cvfl.vehicle.round_log import RoundLog, RoundPart, refusal
 from cvfl.vehicle.v2v import HeadService
 
@@ -75,8 +76,10 @@ class VehicleSession:
         shared: SharedData,
         config_key: str,
         round_log: RoundLog | None = None,
+        monitor: VehicleMonitor | None = None,
     ) -> None:
         self.vehicle_id = vehicle_id
+        self.monitor = monitor  # the process's metrics (--metrics-listen), shared by a host's vehicles
         self.round_log = round_log or RoundLog()
         self.rounds = config.run.rounds  # Step 1 of round rounds + 1 is the final evaluation, not a round
         self.tls = tls
@@ -215,6 +218,8 @@ class VehicleSession:
             losses=[float(x) for x in losses],
         )
         await self._send(pb.SessionMessage(feedback=feedback))
+        if self.monitor is not None:
+            self.monitor.evaluations.inc()
 
     async def _send(self, message: pb.SessionMessage) -> None:
         """Send ``message`` on the session; a session already broken says so on its read side, so it is logged."""
@@ -242,6 +247,8 @@ class VehicleSession:
             raise
         finally:
             self.round_log.took_part(self.vehicle_id, part)
+            if self.monitor is not None:
+                self.monitor.took_part(part.role, part.lost is not None, 4 * self.num_parameters)
 
     async def _train(self, instruction: pb.Instruction, part: RoundPart) -> str | None:
         """Train as planned and upload; return why the receiver did not take the update (None: it did)."""

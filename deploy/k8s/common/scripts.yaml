@@ -28,7 +28,7 @@ data:
     fi
     if [ -f "$out/checkpoint.npz" ]; then mode=--resume; else mode=--force; fi
     exec cvfl-server --listen 0.0.0.0:50051 --config /etc/cvfl/config.toml --data-dir /data \
-      --out "$out" "$mode" --tls-dir /pki --log-level INFO "$@"
+      --out "$out" "$mode" --tls-dir /pki --health-listen 0.0.0.0:50060 --log-level INFO "$@"
 
   # The init container of vehicle pod cvfl-vehicle-<i>: copies vehicle-<i>.crt/.key out of
   # the Secret of all vehicles (/secret) into the pod's own /pki, so the vehicle's container
@@ -61,4 +61,4 @@ data:
     exec cvfl-vehicle --server cvfl-server:50051 --vehicle-id "$i" \
       --v2v-listen 0.0.0.0:50052 --v2v-advertise "$host:50052" --data-dir /data \
       --tls-ca /tls/ca.crt --tls-crl /tls/crl.pem --tls-cert "/pki/vehicle-$i.crt" --tls-key "/pki/vehicle-$i.key" \
-      --log-level INFO "$@"
+      --health-listen 0.0.0.0:50060 --log-level INFO "$@"

@@ -89,13 +89,16 @@ spec:
             - name: v2v
               containerPort: 50052
               protocol: TCP
+            - name: health  # plaintext grpc.health.v1 Check only, for the kubelet (docs/ops.md)
+              containerPort: 50060
+              protocol: TCP
           lifecycle:
             preStop:  # SIGINT stops it at once (exit 130), before Kubernetes sends SIGTERM (143)
               exec:
                 command: [sh, -c, "kill -INT 1"]
-          readinessProbe:  # V2V serves once the vehicle has joined the run
-            tcpSocket:
-              port: v2v
+          readinessProbe:  # SERVING once the vehicle has joined the run (grpc.health.v1, docs/ops.md)
+            grpc:
+              port: 50060
             periodSeconds: 5
           resources:
             requests:

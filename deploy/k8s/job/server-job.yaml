@@ -37,13 +37,17 @@ spec:
             - name: grpc
               containerPort: 50051
               protocol: TCP
+            - name: health  # plaintext grpc.health.v1 Check only, for the kubelet (docs/ops.md)
+              containerPort: 50060
+              protocol: TCP
           lifecycle:
             preStop:  # SIGINT stops it at once (exit 130), before Kubernetes sends SIGTERM (143)
               exec:
                 command: [sh, -c, "kill -INT 1"]
-          readinessProbe:  # the Service sends vehicles here once the server listens
-            tcpSocket:
-              port: grpc
+          readinessProbe:  # the Service sends vehicles here while they may join (grpc.health.v1, docs/ops.md)
+            grpc:
+              port: 50060
+              service: cvfl.v1.Mec/Join
             periodSeconds: 5
           resources:
             requests:
