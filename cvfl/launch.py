@@ -45,6 +45,7 @@ def launch(
     mode: Mode = "new",
     tls: bool = True,
     per_process: int = 1,
+    extra_server_args: list[str] | None = None,
 ) -> dict:
     """Run ``config`` as real processes on loopback; return the summary the server wrote.
 
@@ -59,7 +60,8 @@ def launch(
     lock_fd = take_directory(out)  # before anything is written to OUT; the server inherits it (--lock-fd)
     try:
         check_outputs(out, mode, config, "cvfl launch", held=True)
-        return _launch(config, out, lock_fd, on_event, log_dir, extra_vehicle_args, mode, tls, per_process)
+        vehicle_args = (extra_vehicle_args, extra_server_args)
+        return _launch(config, out, lock_fd, on_event, log_dir, vehicle_args, mode, tls, per_process)
     finally:
         os.close(lock_fd)
 
@@ -70,11 +72,12 @@ def _launch(
     lock_fd: int,
     on_event,
     log_dir,
-    extra_vehicle_args,
+    extra_args: tuple[list[str] | None, list[str] | None],
     mode: Mode,
     tls: bool,
     per_process: int,
 ) -> dict:
+    extra_vehicle_args, extra_server_args = extra_args  # each program's own options (--metrics-listen)
     tls_dir = run_pki(out / "tls", config.run.vehicles, reuse=mode == "resume") if tls else None
     server_tls = ["--tls-dir", str(tls_dir)] if tls_dir else ["--insecure"]
     # the operator chose this config: its plug-ins are theirs, so the vehicles may run them
@@ -111,6 +114,7 @@ def _launch(
                     "INFO",
                     *_MODE_FLAGS[mode],
                     *server_tls,
+                    *(extra_server_args or []),
                 ],
                 stdout=subprocess.PIPE,
                 stderr=log_file("server.log"),

@@ -8,6 +8,7 @@ of four vehicles and one vehicle), all with ``--metrics-listen``, 3 rounds of th
 from __future__ import annotations
 
 import http.client
+import re
 import socket
 import threading
 
@@ -19,6 +20,7 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from cvfl.server.monitor import lost_by_cause
 from cvfl.transport import pki
+from cvfl.transport.pki import vehicle_host_name
 from cvfl.transport.probes import MEC, MEC_JOIN, NOT_SERVING, SERVING, V2V
 from tests.conftest import CvflServer, blobs_config
 
@@ -54,14 +56,17 @@ def total(samples: dict, name: str, **labels: str) -> float:
     return sum(v for (n, ls), v in samples.items() if n == name and wanted <= set(ls))
 
 
-def mtls_channel(tls_dir, files: pki.TlsFiles | None, address: str) -> grpc.Channel:
+def mtls_channel(tls_dir, files: pki.TlsFiles | None, address: str, host_name: str | None = None) -> grpc.Channel:
+    """Return a channel to ``address`` over mTLS with ``files`` (None: no client certificate), verifying the peer as
+    ``host_name`` (a head's V2V service: its vehicle's name)."""
     ca = (tls_dir / "ca.crt").read_bytes()
     if files is None:
         credentials = grpc.ssl_channel_credentials(root_certificates=ca)
     else:
         _, cert, key = files.read()
         credentials = grpc.ssl_channel_credentials(root_certificates=ca, private_key=key, certificate_chain=cert)
-    return grpc.secure_channel(address, credentials)
+    options = [("grpc.ssl_target_name_override", host_name)] if host_name else []
+    return grpc.secure_channel(address, credentials, options=options)
 
 
 def check(channel: grpc.Channel, service: str = "") -> int:
@@ -131,6 +136,11 @@ def run(tmp_path_factory):
             seen["vehicle_health"] = (check(vehicle_health), check(vehicle_health, V2V))
         with mtls_channel(server.tls_dir, pki.vehicle_files(server.tls_dir, 3), server.address) as channel:
             seen["services"] = sorted(ProtoReflectionDescriptorDatabase(channel).get_services())
+        # vehicle 4's V2V service: health and reflection over its mTLS, for a certificate of another vehicle
+        (v2v_port,) = re.findall(r"vehicle 4 joined \(V2V at [\d.]+:(\d+)\)", server.log.read_text())
+        v2v = f"127.0.0.1:{v2v_port}"
+        with mtls_channel(server.tls_dir, pki.vehicle_files(server.tls_dir, 2), v2v, vehicle_host_name(4)) as channel:
+            seen["v2v"] = (check(channel, V2V), sorted(ProtoReflectionDescriptorDatabase(channel).get_services()))
         with mtls_channel(server.tls_dir, None, server.address) as channel:
             try:
                 ProtoReflectionDescriptorDatabase(channel).get_services()
@@ -196,6 +206,7 @@ def test_health_follows_the_run_not_serving_serving_not_serving(run):
     assert seen["before"] == (NOT_SERVING, NOT_SERVING, SERVING)
     assert seen["after"] == (NOT_SERVING, NOT_SERVING, NOT_SERVING)
     assert seen["vehicle_health"] == (SERVING, SERVING)  # still in the run until the server's SHUTDOWN
+    assert seen["v2v"][0] == SERVING  # the same over the V2V service's own mTLS
     assert seen["exit"] == 0
 
 
@@ -203,6 +214,7 @@ def test_reflection_lists_the_services_over_mtls_and_not_without_a_client_certif
     _, _, _, seen = run
     assert seen["services"] == sorted([MEC, "grpc.health.v1.Health", "grpc.reflection.v1alpha.ServerReflection"])
     assert seen["without_certificate"] == grpc.StatusCode.UNAVAILABLE
+    assert seen["v2v"][1] == sorted([V2V, "grpc.health.v1.Health", "grpc.reflection.v1alpha.ServerReflection"])
 
 
 def test_a_flood_of_health_checks_is_answered_or_refused_and_the_run_goes_on(run):

@@ -135,6 +135,7 @@ def launch(
         "at most 500.",
     ),
     fail_on_degraded: opt.FailOnDegraded = False,
+    metrics_listen: opt.MetricsListen = None,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Run the same process as `cvfl simulate` as real processes: one cvfl-server and N cvfl-vehicle on loopback."""
@@ -174,6 +175,8 @@ def launch(
                 progress.update(bar, description=f"joined {len(joined)}/{cfg.run.vehicles}")
             elif event["event"] == "started":
                 progress.update(bar, description=label)
+            elif event["event"] == "metrics":  # the server's --metrics-listen (docs/ops.md)
+                progress.console.print(f"metrics on http://{event['address']}/metrics")
             if event["event"] == "round":
                 m = event["metrics"]
                 progress.update(
@@ -184,7 +187,10 @@ def launch(
                     part=m["n_participants"],
                 )
 
-        summary = run_launch(cfg, out, on_event, mode=mode, tls=not insecure, per_process=group)
+        server_args = ["--metrics-listen", metrics_listen] if metrics_listen else []
+        summary = run_launch(
+            cfg, out, on_event, mode=mode, tls=not insecure, per_process=group, extra_server_args=server_args
+        )
     print_summary(summary, out, cfg, "cvfl launch")
     _refuse_if_degraded(summary, fail_on_degraded)
 
