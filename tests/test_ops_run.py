@@ -141,6 +141,14 @@ def run(tmp_path_factory):
         v2v = f"127.0.0.1:{v2v_port}"
         with mtls_channel(server.tls_dir, pki.vehicle_files(server.tls_dir, 2), v2v, vehicle_host_name(4)) as channel:
             seen["v2v"] = (check(channel, V2V), sorted(ProtoReflectionDescriptorDatabase(channel).get_services()))
+        # a stranger: a vehicle certificate of another CA, trusting this run's CA
+        stranger = directory / "stranger"
+        pki.create(stranger, 1)
+        with mtls_channel(server.tls_dir, pki.vehicle_files(stranger, 0), server.address) as channel:
+            try:
+                seen["stranger"] = check(channel)
+            except grpc.RpcError as exc:
+                seen["stranger"] = exc.code()
         with mtls_channel(server.tls_dir, None, server.address) as channel:
             try:
                 ProtoReflectionDescriptorDatabase(channel).get_services()
@@ -214,6 +222,7 @@ def test_reflection_lists_the_services_over_mtls_and_not_without_a_client_certif
     _, _, _, seen = run
     assert seen["services"] == sorted([MEC, "grpc.health.v1.Health", "grpc.reflection.v1alpha.ServerReflection"])
     assert seen["without_certificate"] == grpc.StatusCode.UNAVAILABLE
+    assert seen["stranger"] == grpc.StatusCode.UNAVAILABLE  # its handshake fails: no call at all
     assert seen["v2v"][1] == sorted([V2V, "grpc.health.v1.Health", "grpc.reflection.v1alpha.ServerReflection"])
 
 

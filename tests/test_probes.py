@@ -16,6 +16,7 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoReflectionDescriptorDatabase
 
+from cvfl.core.errors import ExitCode
 from cvfl.transport import aio, pki
 from cvfl.transport.guard import Gate
 from cvfl.transport.probes import (
@@ -31,6 +32,7 @@ from cvfl.transport.probes import (
 )
 from cvfl.transport.telemetry import Telemetry
 from cvfl.transport.tls import Tls
+from tests.conftest import one_line_error, run_cli
 
 SERVICES = [MEC, "grpc.health.v1.Health", "grpc.reflection.v1alpha.ServerReflection"]
 
@@ -236,3 +238,23 @@ def test_the_plaintext_health_port_answers_check_and_nothing_else():
             assert joined.value.code() == grpc.StatusCode.UNIMPLEMENTED
     finally:
         server.stop(None)
+
+
+@pytest.mark.slow  # runs the programs
+@pytest.mark.parametrize(
+    ("module", "args", "message"),
+    [
+        ("cvfl.cli.vehicle", ["--vehicle-ids", "0-1", "--health-listen", "127.0.0.1:0"], "--health-listen answers for"),
+        (
+            "cvfl.cli.vehicle",
+            ["--vehicle-id", "0", "--metrics-listen", "somehost:1"],
+            "--metrics-listen needs HOST:PORT",
+        ),
+        ("cvfl.cli.server", ["--metrics-listen", "127.0.0.1:http"], "--metrics-listen needs HOST:PORT"),
+    ],
+)
+def test_a_bad_ops_option_is_one_line(module, args, message, tmp_path):
+    server = ["--server", "127.0.0.1:1", "--insecure"] if module == "cvfl.cli.vehicle" else ["--insecure"]
+    extra = ["--out", str(tmp_path / "out"), "--vehicles", "2", "--rounds", "1"] if module == "cvfl.cli.server" else []
+    result = run_cli(*server, *extra, *args, module=module)
+    assert message in one_line_error(result, ExitCode.USAGE)

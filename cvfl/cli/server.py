@@ -83,6 +83,10 @@ def serve(
     """
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(name)s %(message)s", stream=sys.stderr)
     mode = opt.output_mode(resume, force)
+    if metrics_listen is not None:
+        from cvfl.transport.telemetry import listen_address
+
+        listen_address(metrics_listen)  # a bad address is refused before anything loads
     cfg = opt.resolve(
         config,
         set_,

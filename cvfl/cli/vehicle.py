@@ -91,6 +91,10 @@ def run(
     if (vehicle_id is None) == (vehicle_ids is None):
         raise CvflError("give --vehicle-id ID (one vehicle) or --vehicle-ids 0-99 (many in this process), not both")
     tls_options: opt.TlsOptions = (tls_dir, tls_ca, tls_cert, tls_key, tls_crl, insecure)
+    if metrics_listen is not None:
+        from cvfl.transport.telemetry import listen_address
+
+        listen_address(metrics_listen)  # a bad address is refused before anything loads
     if health_listen is not None and vehicle_ids is not None:
         raise CvflError("--health-listen answers for one vehicle: not with --vehicle-ids (probe each V2V port)")
     common = dict(
