@@ -17,6 +17,7 @@ Check only, nothing else, for probes that speak no TLS (the kubelet's).
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import threading
 from collections import Counter
@@ -26,9 +27,9 @@ from dataclasses import dataclass
 
 import grpc
 from google.protobuf.message import DecodeError, Message
+from grpc_health.v1 import health as grpc_health
 from grpc_health.v1 import health_pb2
-from grpc_reflection.v1alpha import reflection_pb2
-from grpc_reflection.v1alpha._async import ReflectionServicer
+from grpc_reflection.v1alpha import reflection, reflection_pb2
 
 from cvfl.transport import aio
 from cvfl.transport.aio import AsyncServer, Signal
@@ -38,8 +39,8 @@ from cvfl.transport.wire import bidi_stream as wire_bidi_stream
 
 log = logging.getLogger("cvfl.probes")
 
-HEALTH = "grpc.health.v1.Health"
-REFLECTION = "grpc.reflection.v1alpha.ServerReflection"
+HEALTH = grpc_health.SERVICE_NAME  # "grpc.health.v1.Health"
+REFLECTION = reflection.SERVICE_NAME  # "grpc.reflection.v1alpha.ServerReflection"
 SERVING = health_pb2.HealthCheckResponse.SERVING
 NOT_SERVING = health_pb2.HealthCheckResponse.NOT_SERVING
 
@@ -97,7 +98,7 @@ class ProbeGate:
         certificates = context.auth_context().get("x509_pem_cert")
         if not certificates:
             raise Rejected(grpc.StatusCode.UNAUTHENTICATED, "a client certificate is required")
-        serial = serial_of(certificates[0])
+        serial = _serial(certificates[0])
         if serial in self.revoked():
             raise Rejected(grpc.StatusCode.PERMISSION_DENIED, "not authorized: the certificate is revoked")
         return Prober(serial, f"certificate {serial:x}")
@@ -122,6 +123,12 @@ class ProbeGate:
                 self._calls[prober.key] -= 1
                 if not self._calls[prober.key]:
                     del self._calls[prober.key]
+
+
+@functools.lru_cache(maxsize=256)
+def _serial(cert_pem: bytes) -> int:
+    """Return a certificate's serial, parsed once however often it probes (a flood of checks)."""
+    return serial_of(cert_pem)
 
 
 def _parse(message_type: type[Message], raw: bytes) -> Message:
@@ -193,7 +200,7 @@ class Health:
 
 def reflection_handlers(service_names: Sequence[str], gate: ProbeGate) -> list[grpc.GenericRpcHandler]:
     """Return the gated handler of server reflection, listing ``service_names`` (and health's and its own)."""
-    servicer = ReflectionServicer((*service_names, HEALTH, REFLECTION))
+    servicer = reflection.aio.ReflectionServicer((*service_names, HEALTH, REFLECTION))
 
     async def info(raw_messages, context, caller: Prober) -> AsyncIterator[reflection_pb2.ServerReflectionResponse]:
         async def requests() -> AsyncIterator[reflection_pb2.ServerReflectionRequest]:
