@@ -24,6 +24,7 @@ from cvfl.rounds.settlement import member_on_time, settle
 from cvfl.server.engine import RoundEngine
 from cvfl.server.outputs import Mode, RunOutputs
 from cvfl.server.runner import RunSetup, build_engine, prepare_run, run_engine
+from cvfl.server.tracking import Plot
 from cvfl.vehicle.agent import VehicleAgent
 
 
@@ -95,15 +96,16 @@ def run_simulation(
     out_dir: str | Path | None = None,
     on_round: Callable[[dict], None] | None = None,
     mode: Mode = "new",
+    plot: Plot | None = None,
 ) -> tuple[list[dict], dict]:
     """Run ``config`` in-process; return (metrics per round, summary) and write them to ``out_dir``.
 
     ``mode``: ``"new"`` refuses a directory that holds a run, ``"resume"`` continues
-    it from its checkpoint, ``"force"`` starts over.
+    it from its checkpoint, ``"force"`` starts over. ``plot``: the run's figure for MLflow (``tracking.mlflow``).
     """
     if out_dir is None:
         engine, _ = build_simulation(config)
         return run_engine(engine, config, None, on_round)
     with RunOutputs(out_dir, mode, config) as outputs:  # taken before the data set is read: a busy --out fails at once
         engine, _ = build_simulation(config)
-        return run_engine(engine, config, outputs, on_round)
+        return run_engine(engine, config, outputs, on_round, plot=plot)

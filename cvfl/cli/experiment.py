@@ -16,8 +16,9 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 from rich.text import Text
 
+from cvfl.cli import options as opt
 from cvfl.cli.output import console, out_console
-from cvfl.core.errors import CvflError, RunsFailed
+from cvfl.core.errors import ConfigError, CvflError, RunsFailed
 
 experiment_app = typer.Typer(help="Reproduce the paper's tables and figures.", no_args_is_help=True)
 
@@ -122,6 +123,7 @@ def run(
         min=0.01,
         help="With --ray: CPUs Ray reserves for each run, default 1 (its whole part is its torch threads).",
     ),
+    set_: opt.TrackingSet = None,
 ) -> None:
     """Run experiments × variants × algorithms × seeds, in parallel, resumably.
 
@@ -130,9 +132,19 @@ def run(
     Configurations whose data set is missing (MNIST) are skipped with a note.
     A failed run is reported with its config and the others go on; the exit
     status is then non-zero. With --ray each run is a Ray task whose output
-    files are gathered into --out (no shared file system needed).
+    files are gathered into --out (no shared file system needed). With
+    --set tracking.mlflow=URI each run is an MLflow run, named by its label.
     """
     from cvfl.experiments import expand, log_invocation, resolve_experiments, run_experiments, write_manifests
+    from cvfl.experiments.runner import check_tracking_of
+
+    tracking = list(set_ or [])
+    for item in tracking:
+        if not item.split("=", 1)[0].strip().startswith("tracking."):
+            raise ConfigError(
+                f"--set {item!r}: cvfl experiment run takes tracking.* keys only (where every run's metrics also "
+                "go); the runs' other keys are the experiment file's"
+            )
 
     backend = None
     if ray or ray_address is not None:
@@ -145,7 +157,8 @@ def run(
         raise CvflError("--ray-cpus-per-run applies to Ray tasks only: add --ray (or --ray-address)")
     experiments = resolve_experiments(names, experiments_dir)
     seed_list = list(range(1, seeds + 1))
-    expansion = expand(experiments, seed_list, out, rounds=rounds, max_vehicles=max_vehicles)
+    expansion = expand(experiments, seed_list, out, rounds=rounds, max_vehicles=max_vehicles, tracking=tracking)
+    check_tracking_of(expansion.runs)  # a store that cannot be written refuses the sweep before any run
     write_manifests(experiments, expansion, out)
     _print_skipped(expansion.skipped)
 

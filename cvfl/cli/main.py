@@ -93,6 +93,7 @@ def simulate(
         vehicles=vehicles,
         seed=seed,
     )
+    from cvfl.report.run_plot import plot_run
     from cvfl.simulation import run_simulation
 
     label = run_label(cfg, f"{cfg.run.dataset}-{cfg.run.model}", *(["shift"] if cfg.run.shift else []))
@@ -104,7 +105,7 @@ def simulate(
                 bar, advance=1, acc=f"{m['test_accuracy']:.3f}", heads=m["n_cluster_heads"], part=m["n_participants"]
             )
 
-        history, summary = run_simulation(cfg, out, on_round, mode=mode)
+        history, summary = run_simulation(cfg, out, on_round, mode=mode, plot=plot_run)
     print_summary(summary, out, cfg)
     _refuse_if_degraded(summary, fail_on_degraded)
 
@@ -211,11 +212,13 @@ def _checked_run(
     torch, the data set or any process: an --out in use or holding a run, nothing to resume, no data set."""
     from cvfl.learning.datasets import locate_dataset
     from cvfl.server.outputs import check_outputs
+    from cvfl.server.tracking import check_tracking
 
     mode, out = opt.output_mode(resume, force), opt.run_out(out, resume)
     cfg = opt.resolve(config, overrides, data_dir, resume_from=out if resume else None, **flags)
     if out is not None:
         check_outputs(out, mode, cfg, f"cvfl {command}")
+    check_tracking(cfg)  # a store that cannot be written refuses the run before it starts
     if not cfg.run.task:
         locate_dataset(cfg.run.dataset, cfg.run.data_dir or None)
     return mode, out or opt.new_out(command), cfg

@@ -38,6 +38,14 @@ Set = Annotated[
     list[str] | None,
     typer.Option("--set", help="Override any config key, dotted (repeatable): --set radio.resource_blocks=3"),
 ]
+TrackingSet = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--set",
+        help="Where every run's metrics also go, tracking.* keys only (repeatable): --set tracking.mlflow=mlruns "
+        "(docs/tracking.md); the runs' other keys are the experiment file's.",
+    ),
+]
 TimeScale = Annotated[
     float | None,
     typer.Option(help="Also wait the emulated durations × this factor (1 = real time; sets network.time_scale)."),

@@ -18,7 +18,7 @@ from pathlib import Path
 import typer
 
 from cvfl.cli import options as opt
-from cvfl.core.config import dumps_config
+from cvfl.core.config import dumps_config, without_tracking
 from cvfl.core.errors import QuorumLost
 from cvfl.core.memory import memory_line
 from cvfl.transport.bounds import run_limits
@@ -87,9 +87,11 @@ def serve(
     tls = opt.tls_material(tls_dir, tls_ca, tls_cert, tls_key, tls_crl, insecure, server=True)
     from cvfl.learning.datasets import locate_dataset
     from cvfl.server.outputs import RunOutputs, check_outputs
+    from cvfl.server.tracking import check_tracking
 
     # refusals before torch and the data set are loaded (with --lock-fd, cvfl launch holds the lock)
     check_outputs(out, mode, cfg, "cvfl-server", held=lock_fd is not None)
+    check_tracking(cfg)
     if not cfg.run.task:
         locate_dataset(cfg.run.dataset, cfg.run.data_dir or None)
     # --out first: a directory in use, read-only or holding a run fails before anyone joins
@@ -103,6 +105,7 @@ def serve(
 
 def _serve(cfg, listen: str, outputs, events: bool, tls) -> dict:
     """Return the summary of the run served on ``listen``, once its last round is done."""
+    from cvfl.report.run_plot import plot_run
     from cvfl.server.degradation import describe
     from cvfl.server.runner import build_engine, prepare_run, run_engine
     from cvfl.server.service import RemoteFleet
@@ -120,7 +123,7 @@ def _serve(cfg, listen: str, outputs, events: bool, tls) -> dict:
     # read now, re-read when crl.pem changes or on SIGHUP (once the fleet it revokes in serves)
     watch = RevocationWatch(tls, lambda revoked: _revoke(fleet, revoked, log), "cvfl-server") if tls else None
     fleet = RemoteFleet(
-        dumps_config(cfg),
+        dumps_config(without_tracking(cfg)),  # the vehicles need not know where the MEC's metrics also go
         len(setup.initial_params),
         setup.task.num_classes,
         cfg.run.vehicles,
@@ -183,6 +186,7 @@ def _serve(cfg, listen: str, outputs, events: bool, tls) -> dict:
             started=started,
             vehicles_joined=len(joined),
             vehicles_lost=fleet.vehicles_lost,
+            plot=plot_run,
             on_round=lambda m: emit(
                 {"event": "round", "metrics": m},
                 f"round {m['round']}/{cfg.run.rounds}: test_accuracy {m['test_accuracy']:.4f}, heads {m['n_cluster_heads']}, "

@@ -14,6 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, cast
+from urllib.parse import urlsplit
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -255,6 +256,17 @@ class FedDriftConfig:
 
 
 @dataclass
+class TrackingConfig:
+    """Where a run's metrics are also sent as it runs (docs/tracking.md): output sinks, like ``--out``, never part of
+    what the run computes. A resumed run may change them; they are not sent to the vehicles."""
+
+    tensorboard: str = ""  # a directory: each run's event files in DIR/<run name>/; "" = off
+    mlflow: str = ""  # an MLflow tracking URI (a path or file:/path is a file store, http://host:5000); "" = off
+    mlflow_experiment: str = "cvfl"  # the MLflow experiment of the run (cvfl experiment run: the experiment's name)
+    run_name: str = ""  # the MLflow run name and TensorBoard subdirectory; "" = the output directory's name
+
+
+@dataclass
 class Config:
     """The whole run configuration."""
 
@@ -273,6 +285,7 @@ class Config:
     cfl: CflConfig = field(default_factory=CflConfig)
     ifca: IfcaConfig = field(default_factory=IfcaConfig)
     feddrift: FedDriftConfig = field(default_factory=FedDriftConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
 
     @property
     def clustering_active(self) -> bool:
@@ -509,6 +522,14 @@ def validate(config: Config) -> Config:
     ):
         if value > 1:
             raise ConfigError(f"{name} = {value} must be ≤ 1 (a difference of 0–1 losses)")
+    if Path(name := config.tracking.run_name).is_absolute() or ".." in Path(name).parts:
+        raise ConfigError(f"tracking.run_name = {name!r} must be a relative name without '..'")
+    try:
+        password = urlsplit(config.tracking.mlflow).password
+    except ValueError as exc:
+        raise ConfigError(f"tracking.mlflow = {config.tracking.mlflow!r} is not a URI: {exc}") from None
+    if password is not None:  # the run's config.toml would keep it
+        raise ConfigError("tracking.mlflow holds a password: give it in MLFLOW_TRACKING_PASSWORD, not in the URI")
     if config.data.min_shards > config.data.max_shards:
         raise ConfigError(
             f"data.min_shards = {config.data.min_shards} exceeds data.max_shards = {config.data.max_shards}"
@@ -516,6 +537,11 @@ def validate(config: Config) -> Config:
     if config.run.data_dir and not Path(config.run.data_dir).is_dir():
         raise ConfigError(f"data directory {config.run.data_dir!r} does not exist")
     return config
+
+
+def without_tracking(config: Config) -> Config:
+    """Return ``config`` with the tracking section at its defaults: what the run computes (tracking is a sink)."""
+    return dataclasses.replace(config, tracking=TrackingConfig())
 
 
 def _is_import_path(value: str) -> bool:

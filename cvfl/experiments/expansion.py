@@ -103,6 +103,7 @@ def expand(
     out: str | Path,
     rounds: int | None = None,
     max_vehicles: int | None = None,
+    tracking: Sequence[str] = (),
 ) -> Expansion:
     """Return every run of ``experiments`` × variants × algorithms × ``seeds`` under ``out``.
 
@@ -118,6 +119,9 @@ def expand(
         Override of ``run.rounds`` (smoke runs); None keeps the files' values.
     max_vehicles
         Matching-bench runs keep only instance sizes up to this (smoke runs).
+    tracking
+        ``tracking.*`` overrides (``cvfl experiment run --set``): where every run's metrics also go. A tracked
+        run is named by its label, in the MLflow experiment of the experiment's name unless they name one.
 
     Variants whose data set is not found (e.g. MNIST without its IDX files) are
     listed in ``skipped`` with the reason instead of being run.
@@ -144,7 +148,7 @@ def expand(
                             )
                         )
                     continue
-                probe = load_config(None, list(run_overrides(experiment, variant, algorithm, 0, rounds)))
+                probe = load_config(None, [*run_overrides(experiment, variant, algorithm, 0, rounds), *tracking])
                 reason = _missing_data(probe, data_cache)
                 if reason is not None:
                     if not any(
@@ -161,10 +165,21 @@ def expand(
                             seed,
                             experiment.kind,
                             run_dir(out, experiment.name, variant.name, algorithm, seed),
-                            overrides=run_overrides(experiment, variant, algorithm, seed, rounds),
+                            overrides=run_overrides(experiment, variant, algorithm, seed, rounds)
+                            + _tracked(probe, tracking, f"{experiment.name}/{variant.name}/{algorithm}/seed{seed}"),
                         )
                     )
     return expansion
+
+
+def _tracked(probe: Config, tracking: Sequence[str], label: str) -> tuple[str, ...]:
+    """Return the tracking overrides of one run: ``tracking``, the run named ``label`` and, unless ``tracking``
+    names one, its MLflow experiment named after the experiment; nothing if the run is not tracked."""
+    if not (probe.tracking.tensorboard or probe.tracking.mlflow):
+        return ()
+    named = any(item.split("=", 1)[0].strip() == "tracking.mlflow_experiment" for item in tracking)
+    experiment = () if named else (f"tracking.mlflow_experiment={json.dumps(label.split('/')[0])}",)
+    return (*tracking, *experiment, f"tracking.run_name={json.dumps(label)}")
 
 
 def manifest(experiment: Experiment, skipped: Sequence[Skipped]) -> dict[str, Any]:

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cvfl.core.config import load_config
+from cvfl.core.config import load_config, without_tracking
 from cvfl.core.errors import ConfigError
 from cvfl.experiments.expansion import RunSpec
 
@@ -44,7 +44,8 @@ def run_status(run: RunSpec) -> str:
         if run.kind == "matching-bench":
             same = json.loads((run.out_dir / "params.json").read_text()) == json.loads(json.dumps(run.bench_params()))
         else:
-            same = load_config(run.out_dir / "config.toml") == run.config()
+            # where the metrics also went (tracking) is no part of what the run computed
+            same = without_tracking(load_config(run.out_dir / "config.toml")) == without_tracking(run.config())
     except (OSError, ValueError, ConfigError):
         same = False
     return "done" if same else "stale"
@@ -84,9 +85,10 @@ def execute_run(run: RunSpec) -> RunOutcome:
             run.out_dir.mkdir(parents=True)
             summary = _execute_bench(run)
         else:
+            from cvfl.report.run_plot import plot_run
             from cvfl.simulation import run_simulation
 
-            _, summary = run_simulation(run.config(), run.out_dir, mode="force")
+            _, summary = run_simulation(run.config(), run.out_dir, mode="force", plot=plot_run)
             (run.out_dir / "error.txt").unlink(missing_ok=True)  # an earlier attempt's
     except Exception as exc:  # noqa: BLE001 - one failed run must not stop the others
         error = f"{type(exc).__name__}: {exc}"
@@ -99,6 +101,22 @@ def execute_run(run: RunSpec) -> RunOutcome:
         )
         return RunOutcome(run, "failed", time.perf_counter() - started, error)
     return RunOutcome(run, "ok", time.perf_counter() - started, summary=summary)
+
+
+def check_tracking_of(runs: Sequence[RunSpec]) -> None:
+    """Return None if every tracking store the runs name can be written, else raise the one-line error of
+    :func:`cvfl.server.tracking.check_tracking`: before any run starts."""
+    from cvfl.server.tracking import check_tracking
+
+    checked = set()
+    for run in runs:
+        if run.kind == "matching-bench":
+            continue
+        config = run.config()
+        stores = (config.tracking.tensorboard, config.tracking.mlflow, config.tracking.mlflow_experiment)
+        if (stores[0] or stores[1]) and stores not in checked:
+            checked.add(stores)
+            check_tracking(config)
 
 
 def _execute_bench(run: RunSpec) -> dict[str, Any]:

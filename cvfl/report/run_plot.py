@@ -36,6 +36,11 @@ def plot_runs(directories: Sequence[str | Path], out: str | Path) -> Path:
     return target
 
 
+def plot_run(directory: str | Path, out: str | Path) -> Path:
+    """Return the PNG of one run's figure, as ``cvfl plot DIR`` draws it (the plot a tracking store keeps)."""
+    return plot_runs([directory], out)
+
+
 def runs_figure(directories: Sequence[str | Path]) -> Figure:
     """Return the figure of :func:`plot_runs`: one panel per metric of ``PANELS``, one line per run."""
     import matplotlib

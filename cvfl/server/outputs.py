@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal, TextIO
 
-from cvfl.core.config import Config, dumps_config, load_config, to_dict
+from cvfl.core.config import Config, dumps_config, load_config, to_dict, without_tracking
 from cvfl.core.errors import CheckpointError, OutputDirError
 
 if TYPE_CHECKING:
@@ -67,8 +67,9 @@ def check_outputs(
 
 
 def config_differences(stored: Config, given: Config, where: str | Path) -> list[str]:
-    """Return ``section.key: STORED in WHERE, GIVEN given`` for every key whose value differs, in config order."""
-    ours, theirs = to_dict(stored), to_dict(given)
+    """Return ``section.key: STORED in WHERE, GIVEN given`` for every key whose value differs, in config order;
+    the tracking keys do not count (where the metrics are also sent: a resumed run may change it)."""
+    ours, theirs = to_dict(without_tracking(stored)), to_dict(without_tracking(given))
     return [
         f"{section}.{key}: {_shown(ours[section][key])} in {where}, {_shown(value)} given"
         for section, keys in theirs.items()

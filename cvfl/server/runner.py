@@ -28,6 +28,7 @@ from cvfl.server.degradation import degradation, final_status
 from cvfl.server.engine import TIMING_FIELDS, Fleet, RoundEngine
 from cvfl.server.outputs import RunOutputs
 from cvfl.server.reference import ReferenceTrainer
+from cvfl.server.tracking import Plot, start_tracking
 from cvfl.world.build import make_world
 
 
@@ -164,6 +165,7 @@ def run_engine(
     started: float | None = None,
     vehicles_joined: int | None = None,
     vehicles_lost: Callable[[], int] | None = None,
+    plot: Plot | None = None,
 ) -> tuple[list[dict], dict]:
     """Run ``engine`` to the end; return (metrics per round, summary), written to ``outputs`` when given.
 
@@ -173,6 +175,8 @@ def run_engine(
     ``started`` (``time.perf_counter()``) is when the run began, if before this call;
     ``vehicles_joined`` how many vehicles took part (all of them in-process), and
     ``vehicles_lost`` says at the end how many of them went away (none in-process).
+    The tracking stores of ``config.tracking`` (:mod:`cvfl.server.tracking`) get every round after its
+    checkpoint, and at the end the summary; ``plot`` draws the run's figure for MLflow.
     """
     started = time.perf_counter() if started is None else started
     first_round, previous = 1, []
@@ -182,12 +186,14 @@ def run_engine(
         outputs.write_atomic("config.toml", dumps_config(config))
 
     history = list(previous)
+    tracker = start_tracking(config, outputs.directory if outputs is not None else None, previous, plot)
 
     def record(metrics: dict) -> None:
         history.append(metrics)
         if outputs is not None:
             outputs.append_metrics(metrics)
             outputs.save_checkpoint(engine.checkpoint())
+        tracker.round(metrics)  # after the checkpoint: a store never holds a round a --resume would redo
         if on_round is not None:
             on_round(metrics)
 
@@ -206,12 +212,16 @@ def run_engine(
         )
         if outputs is not None:
             outputs.write_atomic("summary.json", json.dumps(summary, indent=2) + "\n")
+            tracker.finish(summary, outputs.directory)
         return summary
 
     try:
         engine.run(record, first_round=first_round)
     except QuorumLost:
         finish("quorum lost")  # the rounds so far stay resumable (--resume) once enough vehicles are back
+        raise
+    except BaseException as error:
+        tracker.stop(error)  # the stores say the run stopped; its outputs resume it
         raise
     finally:
         engine.world.close()  # a SUMO world frees its simulation (libsumo is one per process)
