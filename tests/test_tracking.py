@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -246,12 +245,12 @@ def test_a_store_that_fails_mid_run_is_warned_about_once_and_the_run_goes_on(tmp
 
     def lose_the_store(metrics: dict) -> None:
         if metrics["round"] == 1:
-            shutil.rmtree(store)  # MLflow's store is gone from round 2 on
+            store.rename(tmp_path / "elsewhere")  # at once, under the writer: MLflow's store is gone from now on
 
     with caplog.at_level(logging.WARNING, logger="cvfl.tracking"):
         _, summary = run_simulation(config, run_dir, lose_the_store)
     warnings = [r.getMessage() for r in caplog.records if r.name == "cvfl.tracking"]
-    assert len(warnings) == 1 and "MLflow" in warnings[0] and "round 2" in warnings[0], warnings
+    assert len(warnings) == 1 and "MLflow" in warnings[0] and "no longer written" in warnings[0], warnings
     assert summary["status"] == "complete" and len(rows(run_dir)) == 3  # the run's own outputs are whole
     assert_same_series(tensorboard_series(tensorboard / "run"), expected(run_dir, float32=True))
     # --resume of the finished run (a new process) writes what the store missed: here, a new store, all of it

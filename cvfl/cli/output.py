@@ -38,3 +38,23 @@ def print_summary(summary: dict, out: Path, config: Config, title: str = "cvfl s
     )
     print_key_values(f"{title} — summary", summary, header="metric", digits=4)
     out_console.print(f"outputs in {out}/ (config.toml, metrics.jsonl, summary.json)")
+    if config.tracking.tensorboard or config.tracking.mlflow:
+        out_console.print(tracking_line(out), markup=False, highlight=False, soft_wrap=True)
+
+
+def tracking_line(out: Path) -> str:
+    """Return where the run's metrics also went, as its tracking.json names them (docs/tracking.md)."""
+    import json
+
+    from cvfl.server.tracking import STATE
+
+    try:
+        state = json.loads((out / STATE).read_text())
+    except (OSError, ValueError):
+        return f"tracking: no store was written (no {out / STATE}; the warnings above say why)"
+    places = []
+    if "tensorboard" in state:
+        places.append(f"TensorBoard {state['tensorboard'].get('dir')}")
+    if "mlflow" in state:
+        places.append(f"MLflow {state['mlflow'].get('uri')} run {state['mlflow'].get('run_id')}")
+    return "tracking: " + "; ".join(places)

@@ -18,7 +18,9 @@ import json
 import logging
 import numbers
 import os
+import queue
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Sequence
 from contextlib import suppress
@@ -312,19 +314,21 @@ class MlflowSink:
 
 
 class Tracker:
-    """The run's tracking stores; every call goes to each. A store that fails is warned about once and dropped:
-    the run goes on, metrics.jsonl keeps every round, and ``--resume`` writes what the store missed."""
+    """The run's tracking stores. They are opened before round 1; then a thread of their own writes each round and
+    the end, so a store costs the round loop a queue put, and a slow one never stalls a round. A store that fails is
+    warned about once and dropped: the run goes on, metrics.jsonl keeps every round, and ``--resume`` writes what
+    the store missed."""
 
     def __init__(self, sinks: Sequence[Sink] = ()) -> None:
         self.sinks = list(sinks)
-        self.run_dir: Path | None = None
+        self._queue: queue.SimpleQueue[tuple[str, str, tuple]] | None = None
+        self._writer: threading.Thread | None = None
 
     def start(self, config: Config, run_dir: Path, previous: Sequence[dict]) -> None:
-        self.run_dir = run_dir
         stored = _read_state(run_dir) if self.sinks else {}
         state = {}
         for sink in list(self.sinks):
-            part = self._call(sink, "start", sink.start, config, run_dir, previous, stored.get(sink.name, {}))
+            part = self._call(sink, "start", "start", config, run_dir, previous, stored.get(sink.name, {}))
             if part is not None:
                 state[sink.name] = part
         if state:
@@ -332,26 +336,43 @@ class Tracker:
                 _write_state(run_dir, state)
             except OSError as exc:
                 log.warning("tracking: %s not written (%s): a --resume starts new tracking runs", STATE, exc)
+        if self.sinks:
+            self._queue = queue.SimpleQueue()
+            self._writer = threading.Thread(target=self._write, args=(self._queue,), name="cvfl-tracking", daemon=True)
+            self._writer.start()
 
     def round(self, metrics: dict) -> None:
-        for sink in list(self.sinks):
-            self._call(sink, f"round {metrics.get('round')}", sink.round, metrics)
+        if self._queue is not None:
+            self._queue.put((f"round {metrics.get('round')}", "round", (dict(metrics),)))
 
     def finish(self, summary: dict, run_dir: Path) -> None:
-        for sink in list(self.sinks):
-            self._call(sink, "the end", sink.finish, summary, run_dir)
-        self.sinks = []
+        """Write the end: the rounds still queued first, then each store's summary and artifacts; return after."""
+        self._last(("the end", "finish", (dict(summary), run_dir)))
 
     def stop(self, error: BaseException) -> None:
         """The run stopped before its end by ``error``: an Exception is ``failed``, Ctrl-C or SIGTERM ``stopped``."""
         failed = isinstance(error, Exception)
-        for sink in list(self.sinks):
-            self._call(sink, "the stop", sink.stop, "failed" if failed else "stopped", failed)
-        self.sinks = []
+        self._last(("the stop", "stop", ("failed" if failed else "stopped", failed)))
 
-    def _call(self, sink: Sink, what: str, action: Callable[..., Any], *args: Any) -> Any:
+    def _last(self, item: tuple[str, str, tuple]) -> None:
+        if self._queue is None or self._writer is None:
+            return
+        self._queue.put(item)
+        self._queue.put(("", "", ()))  # the end of the queue
+        self._writer.join()
+        self._queue = self._writer = None
+
+    def _write(self, items: queue.SimpleQueue[tuple[str, str, tuple]]) -> None:
+        while True:
+            what, method, args = items.get()
+            if not method:
+                return
+            for sink in list(self.sinks):
+                self._call(sink, what, method, *args)
+
+    def _call(self, sink: Sink, what: str, method: str, *args: Any) -> Any:
         try:
-            return action(*args)
+            return getattr(sink, method)(*args)
         except Exception as exc:  # noqa: BLE001 - a store must never stop the run; it is dropped, and said so
             self.sinks.remove(sink)
             log.warning(
