@@ -252,8 +252,8 @@ class MlflowSink:
             have = {key: {m.step for m in self.client.get_metric_history(self.run_id, key)} for key in keys}
         else:
             name = config.tracking.run_name or run_dir.resolve().name
-            tags = {"algorithm": config.run.algorithm, "seed": str(config.run.seed), "cvfl.version": __version__}
-            tags |= {"cvfl.run_dir": str(run_dir.resolve())}
+            tags = {"algorithm": config.run.algorithm, "seed": str(config.run.seed), "cvfl_version": __version__}
+            tags |= {"run_dir": str(run_dir.resolve())}
             self.run_id = self.client.create_run(experiment_id, run_name=name, tags=tags).info.run_id
             self._params(config)
         self.client.set_tag(self.run_id, "status", "running")
