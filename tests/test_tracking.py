@@ -293,3 +293,18 @@ def test_a_run_name_and_a_password_in_the_uri_are_refused_in_one_line():
     with pytest.raises(ConfigError, match="MLFLOW_TRACKING_PASSWORD") as error:
         load_config(None, ["tracking.mlflow=https://me:secret@mlflow.example:5000"])
     assert "secret" not in str(error.value)
+
+
+def test_tensorboard_names_each_run_by_its_directory_and_a_forced_run_replaces_its_own(tmp_path):
+    tensorboard = tmp_path / "tb"
+    sink = f"tracking.tensorboard={tensorboard}"
+    first, second = tmp_path / "a" / "run", tmp_path / "b" / "run"
+    run_simulation(blobs_config(sink, vehicles=6, rounds=2, seed=1), first)
+    run_simulation(blobs_config(sink, vehicles=6, rounds=2, seed=2), second)  # the same name: the next free one
+    assert sorted(p.name for p in tensorboard.iterdir()) == ["run", "run-2"]
+    assert_same_series(tensorboard_series(tensorboard / "run"), expected(first, float32=True))
+    assert_same_series(tensorboard_series(tensorboard / "run-2"), expected(second, float32=True))
+    # --force starts the first run over, with other numbers: its directory holds the new run's rounds only
+    run_simulation(blobs_config(sink, vehicles=6, rounds=3, seed=3), first, mode="force")
+    assert sorted(p.name for p in tensorboard.iterdir()) == ["run", "run-2"]
+    assert_same_series(tensorboard_series(tensorboard / "run"), expected(first, float32=True))
