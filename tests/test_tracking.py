@@ -308,3 +308,16 @@ def test_tensorboard_names_each_run_by_its_directory_and_a_forced_run_replaces_i
     run_simulation(blobs_config(sink, vehicles=6, rounds=3, seed=3), first, mode="force")
     assert sorted(p.name for p in tensorboard.iterdir()) == ["run", "run-2"]
     assert_same_series(tensorboard_series(tensorboard / "run"), expected(first, float32=True))
+
+
+def test_a_tracking_json_pointing_outside_the_store_is_not_followed(tmp_path):
+    """tracking.json is read back from disk: a directory it names outside tracking.tensorboard is not written."""
+    tensorboard, run_dir, elsewhere = tmp_path / "tb", tmp_path / "run", tmp_path / "elsewhere"
+    config = blobs_config(f"tracking.tensorboard={tensorboard}", vehicles=6, rounds=2)
+    run_simulation(config, run_dir)
+    state = json.loads((run_dir / "tracking.json").read_text())
+    state["tensorboard"]["dir"] = str(elsewhere)
+    (run_dir / "tracking.json").write_text(json.dumps(state))
+    run_simulation(config, run_dir, mode="resume")
+    assert not elsewhere.exists()
+    assert_same_series(tensorboard_series(tensorboard / "run-2"), expected(run_dir, float32=True))

@@ -101,7 +101,7 @@ def _mlflow_client(uri: str):
         # MLflow 3 keeps the file store in maintenance and refuses it by default; it is the offline store the
         # extra (mlflow-skinny, no database backend) can write (docs/tracking.md)
         os.environ.setdefault("MLFLOW_ALLOW_FILE_STORE", "true")
-    os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "2")  # a store that is down stalls a round once, briefly
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "2")  # a store that is down is dropped within seconds
     os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
     from mlflow.tracking import MlflowClient
 
@@ -126,6 +126,8 @@ def check_tracking(config: Config) -> None:
         _writable(Path(tracking.tensorboard).expanduser().resolve(), "tracking.tensorboard", tracking.tensorboard)
     if not tracking.mlflow:
         return
+    if not tracking.mlflow_experiment.strip():
+        raise ConfigError("tracking.mlflow_experiment is empty: name the MLflow experiment (default cvfl)")
     uri = mlflow_uri(tracking.mlflow)
     if (directory := store_directory(uri)) is not None:
         _writable(directory, "tracking.mlflow", tracking.mlflow)
@@ -141,8 +143,6 @@ def check_tracking(config: Config) -> None:
 
 def _experiment_id(client: Any, name: str) -> str:
     """Return the id of the MLflow experiment ``name``, created if missing (by this process or a parallel one)."""
-    if not name.strip():
-        raise ConfigError("tracking.mlflow_experiment is empty: name the MLflow experiment (default cvfl)")
     found = client.get_experiment_by_name(name)
     if found is None:
         try:
@@ -189,6 +189,8 @@ class TensorBoardSink:
         from torch.utils.tensorboard import SummaryWriter
 
         own = stored.get("dir") if stored.get("root") == str(self.root) else None
+        if not isinstance(own, str) or not Path(own).resolve().is_relative_to(self.root):
+            own = None  # tracking.json is read back from disk: it names a directory of this root or none
         directory = Path(own) if own else _unused(self.root / (config.tracking.run_name or run_dir.resolve().name))
         # purge_step=1: readers drop what an earlier writer of this directory wrote (the run before a --resume
         # or a --force); the rounds so far are written again, so the directory holds metrics.jsonl's rounds
@@ -245,6 +247,8 @@ class MlflowSink:
         self.client = _mlflow_client(self.uri)
         experiment_id = _experiment_id(self.client, self.experiment)
         self.run_id = stored.get("run_id", "") if previous and stored.get("uri") == self.uri else ""
+        if not isinstance(self.run_id, str) or not self.run_id.isalnum():
+            self.run_id = ""  # read back from disk: an MLflow run id is a hex string
         have: dict[str, set[int]] = {}
         if self.run_id and self._exists(self.run_id, experiment_id):  # a resumed run: the same MLflow run goes on
             self.client.update_run(self.run_id, status="RUNNING")
