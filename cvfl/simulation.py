@@ -26,6 +26,7 @@ from cvfl.rounds.settlement import member_on_time, settle
 from cvfl.server.engine import RoundEngine
 from cvfl.server.outputs import Mode, RunOutputs
 from cvfl.server.runner import RunSetup, build_engine, prepare_run, run_engine
+from cvfl.server.tracking import Plot
 from cvfl.vehicle.agent import VehicleAgent
 from cvfl.vehicle.pool import WorkerPool
 
@@ -125,25 +126,31 @@ def run_simulation(
     on_round: Callable[[dict], None] | None = None,
     mode: Mode = "new",
     workers: int = 1,
+    plot: Plot | None = None,
 ) -> tuple[list[dict], dict]:
     """Run ``config`` in-process; return (metrics per round, summary) and write them to ``out_dir``.
 
     ``mode``: ``"new"`` refuses a directory that holds a run, ``"resume"`` continues
     it from its checkpoint, ``"force"`` starts over. ``workers`` > 1: the vehicles
     train and evaluate on that many forked processes (the same metrics, bit for bit).
+    ``plot``: the run's figure for MLflow (``tracking.mlflow``).
     """
     if out_dir is None:
-        return _run(config, None, on_round, workers)
+        return _run(config, None, on_round, workers, plot)
     with RunOutputs(out_dir, mode, config) as outputs:  # taken before the data set is read: a busy --out fails at once
-        return _run(config, outputs, on_round, workers)
+        return _run(config, outputs, on_round, workers, plot)
 
 
 def _run(
-    config: Config, outputs: RunOutputs | None, on_round: Callable[[dict], None] | None, workers: int
+    config: Config,
+    outputs: RunOutputs | None,
+    on_round: Callable[[dict], None] | None,
+    workers: int,
+    plot: Plot | None,
 ) -> tuple[list[dict], dict]:
     engine, fleet = build_simulation(config, workers)
     try:
-        return run_engine(engine, config, outputs, on_round)
+        return run_engine(engine, config, outputs, on_round, plot=plot)
     finally:
         if fleet.pool is not None:
             fleet.pool.close()
