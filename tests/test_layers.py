@@ -37,10 +37,13 @@ ALLOWED: dict[str, set[str]] = {
     "simulation": BELOW_ROUNDS | {"rounds", "server", "vehicle"},
     "launch": {"core", "transport", "server"},
     "report": BELOW_ROUNDS,
+    "view": BELOW_ROUNDS | {"report"},  # the live view: reads a run directory, draws on report's scene
     "experiments": BELOW_ROUNDS | {"server", "simulation", "report"},
-    "bench": BELOW_ROUNDS | {"transport", "v1", "rounds", "server", "vehicle", "simulation", "launch", "experiments"},
+    "bench": BELOW_ROUNDS
+    | {"transport", "v1", "rounds", "server", "vehicle", "simulation", "launch", "experiments", "report", "view"},
     "cli": BELOW_ROUNDS
-    | {"transport", "v1", "rounds", "server", "vehicle", "simulation", "launch", "report", "experiments", "bench"},
+    | {"transport", "v1", "rounds", "server", "vehicle", "simulation", "launch"}
+    | {"report", "view", "experiments", "bench"},
 }
 # outside cvfl.transport, the protobuf types (cvfl.v1) appear only at the wire's edge: the MEC's service, the
 # vehicle's client and session with the MEC, a head's V2V service, and the bench that plays many sessions

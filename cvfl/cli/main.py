@@ -73,6 +73,7 @@ def simulate(
     resume: opt.Resume = False,
     force: opt.Force = False,
     fail_on_degraded: opt.FailOnDegraded = False,
+    dashboard: opt.DashboardAddress = None,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Run the CVFL process (or vanilla FL) in-process and write its metrics."""
@@ -96,7 +97,7 @@ def simulate(
     from cvfl.simulation import run_simulation
 
     label = run_label(cfg, f"{cfg.run.dataset}-{cfg.run.model}", *(["shift"] if cfg.run.shift else []))
-    with _progress(quiet) as progress:
+    with opt.dashboard(dashboard, out), _progress(quiet) as progress:
         bar = progress.add_task(label, total=cfg.run.rounds, acc="-", heads="-", part="-")
 
         def on_round(m: dict) -> None:
@@ -135,6 +136,7 @@ def launch(
         "at most 500.",
     ),
     fail_on_degraded: opt.FailOnDegraded = False,
+    dashboard: opt.DashboardAddress = None,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Run the same process as `cvfl simulate` as real processes: one cvfl-server and N cvfl-vehicle on loopback."""
@@ -161,7 +163,7 @@ def launch(
     )
     group = per_process_count(per_process, cfg.run.vehicles)
     label = run_label(cfg, f"{cfg.run.vehicles} vehicles")
-    with _progress(quiet) as progress:
+    with opt.dashboard(dashboard, out), _progress(quiet) as progress:  # served by this process: it knows --out
         # the phases first: processes starting, vehicles joining; then the rounds
         bar = progress.add_task(
             f"starting {cfg.run.vehicles} vehicles", total=cfg.run.rounds, acc="-", heads="-", part="-"
@@ -259,6 +261,28 @@ def plot_round_command(
     from cvfl.report.round_plot import plot_round
 
     out_console.print(f"wrote {plot_round(run_dir, round_, out)}")
+
+
+@app.command()
+def view(
+    run_dir: Path = typer.Argument(..., help="A run's output directory (--out), finished or running."),
+    listen: str = typer.Option(
+        "127.0.0.1:8080",
+        metavar="HOST:PORT",
+        help="Where to serve the page (port 0: any free port). Another address than loopback needs the access "
+        "token printed with the URL.",
+    ),
+) -> None:
+    """Serve the live view of a run directory: a finished run replayed round by round, a running one followed.
+
+    The page reads the directory alone (rounds.jsonl, metrics.jsonl, summary.json, config.toml); docs/view.md.
+    Ctrl-C stops it.
+    """
+    from cvfl.view.serve import Dashboard, serve_until_interrupted
+
+    if not (run_dir / "config.toml").is_file() and not (run_dir / "metrics.jsonl").is_file():
+        raise CvflError(f"{run_dir} holds no run (no config.toml, no metrics.jsonl): give a run's --out")
+    serve_until_interrupted(Dashboard(run_dir, listen))
 
 
 @app.command()

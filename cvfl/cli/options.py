@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import signal
 import sys
+from contextlib import AbstractContextManager, nullcontext
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -82,6 +83,15 @@ FailOnDegraded = Annotated[
 Insecure = Annotated[
     bool, typer.Option("--insecure", help="Plaintext gRPC, identities as claimed: trusted networks only.")
 ]
+DashboardAddress = Annotated[
+    str | None,
+    typer.Option(
+        "--dashboard",
+        metavar="HOST:PORT",
+        help="Serve the run's live view on HOST:PORT (e.g. 127.0.0.1:8080; port 0: any free port). Another "
+        "address than loopback needs the access token printed with the URL at start (docs/view.md).",
+    ),
+]
 
 
 # --tls-dir, --tls-ca, --tls-cert, --tls-key, --tls-crl, --insecure: tls_material's first six arguments
@@ -134,6 +144,18 @@ def tls_material(
         "no TLS material: give --tls-dir DIR (make one with `cvfl certs DIR --vehicles N`) or "
         "--tls-ca/--tls-cert/--tls-key; --insecure runs in plaintext"
     )
+
+
+def dashboard(address: str | None, out: Path, tls: Tls | None = None) -> AbstractContextManager[object]:
+    """Return what serves ``--dashboard``'s live view of ``out`` in a ``with`` block (nothing without an address).
+
+    The address and the ``view`` extra are checked now, before the run starts; the server starts on entry.
+    """
+    if address is None:
+        return nullcontext()
+    from cvfl.view.serve import Dashboard
+
+    return Dashboard(out, address, tls=(tls.cert, tls.key) if tls is not None else None)
 
 
 def output_mode(resume: bool, force: bool) -> Mode:

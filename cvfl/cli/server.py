@@ -55,6 +55,7 @@ def serve(
     tls_crl: opt.TlsCrl = None,
     insecure: opt.Insecure = False,
     fail_on_degraded: opt.FailOnDegraded = False,
+    dashboard: opt.DashboardAddress = None,
     events: bool = typer.Option(False, help="Print one JSON line per event on stdout (for cvfl launch)."),
     log_level: str = typer.Option("WARNING", help="Python logging level."),
     lock_fd: int | None = typer.Option(
@@ -93,7 +94,8 @@ def serve(
     if not cfg.run.task:
         locate_dataset(cfg.run.dataset, cfg.run.data_dir or None)
     # --out first: a directory in use, read-only or holding a run fails before anyone joins
-    with RunOutputs(out, mode, cfg, "cvfl-server", lock_fd) as outputs:
+    view = opt.dashboard(dashboard, out, tls)  # its address and extra checked before the run starts
+    with RunOutputs(out, mode, cfg, "cvfl-server", lock_fd) as outputs, view:
         summary = _serve(cfg, listen, outputs, events, tls)
     if fail_on_degraded:
         from cvfl.server.degradation import refuse_degraded

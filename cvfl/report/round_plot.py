@@ -267,6 +267,33 @@ def draw_round(scene: Scene, x_m: np.ndarray, y_m: np.ndarray, metrics: dict, ti
     return figure
 
 
+def run_scene(config: Config) -> Scene:
+    """Return the scene of a run from its config alone, without matplotlib and without starting SUMO.
+
+    What ``cvfl view`` draws the rounds on. A SUMO world's scene has no traffic: that moves with the rounds.
+    """
+    from types import SimpleNamespace
+
+    from cvfl.world.build import make_world
+    from cvfl.world.sumo.setup import sumo_cells, sumo_scenario, uses_sumo
+
+    if not uses_sumo(config):
+        world = make_world(config)  # the analytic world: nothing is drawn until a placement is asked for
+        try:
+            return _emulated_scene(config, world.params.freeway, world.params.parking_lot)
+        finally:
+            world.close()
+    bounds_m = None
+    if config.world.fcd:
+        from cvfl.world.sumo.trace import FcdTrace
+
+        bounds_m = FcdTrace(Path(config.world.fcd), config.world.sumo_warmup_s).bounds_m
+    cells, radius_m = sumo_cells(config, sumo_scenario(config, bounds_m))
+    # the attributes of a SumoWorld that _sumo_scene reads
+    cell_world = SimpleNamespace(gnodebs_m=cells, cell_radius_m=radius_m, trace=SimpleNamespace(bounds_m=bounds_m))
+    return _sumo_scene(config, cell_world, None)
+
+
 def _emulated_scene(config: Config, freeway: FreewayParams, lot: ParkingLotParams) -> Scene:
     """Return the scene of the emulated worlds: the freeway's lanes, or the parking lot beside the gNodeB."""
     gnodeb = np.array([[freeway.bs_position_m, freeway.bs_offset_m]])
@@ -296,7 +323,7 @@ def _emulated_scene(config: Config, freeway: FreewayParams, lot: ParkingLotParam
     )
 
 
-def _sumo_scene(config: Config, world, traffic: tuple[np.ndarray, np.ndarray]) -> Scene:
+def _sumo_scene(config: Config, world, traffic: tuple[np.ndarray, np.ndarray] | None) -> Scene:
     """Return the scene of a SUMO world: its network's lanes and bounding box (an FCD trace: the trace's box)."""
     net = _sumo_net_path(config)
     lanes: list[tuple[np.ndarray, float]] = []

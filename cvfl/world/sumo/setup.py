@@ -19,7 +19,7 @@ from cvfl.world.analytic import WorldParams
 from cvfl.world.mobility import FreewayParams
 from cvfl.world.sumo.scenarios import SUMO_SCENARIOS, Scenario, city_scenario, freeway_scenario, sumo_home
 
-__all__ = ["uses_sumo", "parse_gnodebs", "make_sumo_world"]
+__all__ = ["uses_sumo", "parse_gnodebs", "sumo_scenario", "sumo_cells", "make_sumo_world"]
 
 
 def uses_sumo(config: Config) -> bool:
@@ -64,6 +64,39 @@ def _user_scenario(path: str) -> Scenario:
     )
 
 
+def sumo_scenario(config: Config, fcd_bounds_m: tuple[float, float, float, float] | None = None) -> Scenario:
+    """Return the SUMO scenario of ``config``: its ``.sumocfg`` (or FCD trace), default gNodeBs and cell radius.
+
+    SUMO is not started; a bundled scenario is generated at first use. An FCD trace's scenario is its bounding
+    box ``fcd_bounds_m`` (x0, y0, x1, y1): read from the trace when not given.
+    """
+    w, run = config.world, config.run
+    if w.fcd:
+        if fcd_bounds_m is None:
+            from cvfl.world.sumo.trace import FcdTrace
+
+            fcd_bounds_m = FcdTrace(Path(w.fcd), w.sumo_warmup_s).bounds_m
+        x0, y0, x1, y1 = fcd_bounds_m
+        return Scenario(
+            "fcd", Path(w.fcd), (((x0 + x1) / 2, (y0 + y1) / 2),), float(np.hypot(x1 - x0, y1 - y0) / 2) or 1.0, 0.0
+        )
+    if w.sumo_config:
+        return _user_scenario(w.sumo_config)
+    if run.scenario == "sumo-city":
+        return city_scenario(seed=run.seed)
+    return freeway_scenario(FreewayParams(road_length_m=w.road_length_m, bs_position_m=w.road_length_m / 2))
+
+
+def sumo_cells(config: Config, scenario: Scenario) -> tuple[np.ndarray, float]:
+    """Return the (C, 2) gNodeB positions and the cell radius of a SUMO run: ``world.gnodebs`` and
+    ``world.cell_radius_m`` where given, else ``scenario``'s."""
+    w = config.world
+    cells = parse_gnodebs(w.gnodebs) if w.gnodebs else np.asarray(scenario.gnodebs_m, dtype=float)
+    if len(cells) == 0:
+        raise ConfigError(f"world.gnodebs = {w.gnodebs!r} names no gNodeB")
+    return cells, float(w.cell_radius_m or scenario.cell_radius_m)
+
+
 def make_sumo_world(config: Config, params: WorldParams):
     """Return the :class:`~cvfl.world.sumo.world.SumoWorld` of ``config`` (SUMO started, warm-up done)."""
     from cvfl.world.sumo.trace import FcdTrace, LiveSumo, Trace
@@ -79,28 +112,18 @@ def make_sumo_world(config: Config, params: WorldParams):
     trace: Trace
     if w.fcd:
         trace = FcdTrace(Path(w.fcd), w.sumo_warmup_s)
-        x0, y0, x1, y1 = trace.bounds_m
-        scenario = Scenario(
-            "fcd", Path(w.fcd), (((x0 + x1) / 2, (y0 + y1) / 2),), float(np.hypot(x1 - x0, y1 - y0) / 2) or 1.0, 0.0
-        )
+        scenario = sumo_scenario(config, trace.bounds_m)
     else:
-        if w.sumo_config:
-            scenario = _user_scenario(w.sumo_config)
-        elif run.scenario == "sumo-city":
-            scenario = city_scenario(seed=run.seed)
-        else:
-            scenario = freeway_scenario(FreewayParams(road_length_m=w.road_length_m, bs_position_m=w.road_length_m / 2))
+        scenario = sumo_scenario(config)
         trace = LiveSumo(scenario.config_path, run.seed, w.sumo_step_s, w.sumo_warmup_s or scenario.warmup_s)
-    cells = parse_gnodebs(w.gnodebs) if w.gnodebs else np.asarray(scenario.gnodebs_m, dtype=float)
-    if len(cells) == 0:
-        raise ConfigError(f"world.gnodebs = {w.gnodebs!r} names no gNodeB")
+    cells, radius_m = sumo_cells(config, scenario)
     world = SumoWorld(
         params,
         trace,
         run.vehicles,
         run.seed,
         cells,
-        w.cell_radius_m or scenario.cell_radius_m,
+        radius_m,
         w.sumo_horizon_s,
         handover=config.radio.handover,
         backhaul_delay_s=config.radio.backhaul_delay_s,
