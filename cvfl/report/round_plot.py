@@ -305,15 +305,11 @@ def run_scene(config: Config) -> Scene:
     """
     from types import SimpleNamespace
 
-    from cvfl.world.build import make_world
-    from cvfl.world.sumo.setup import sumo_cells, sumo_scenario, uses_sumo
+    from cvfl.world.sumo.setup import sumo_cells, sumo_scenario
 
     if not uses_sumo(config):
-        world = make_world(config)  # the analytic world: nothing is drawn until a placement is asked for
-        try:
-            return _emulated_scene(config, world.params.freeway, world.params.parking_lot)
-        finally:
-            world.close()
+        params = world_params(config)
+        return _emulated_scene(config, params.freeway, params.parking_lot)
     bounds_m = None
     if config.world.fcd:
         from cvfl.world.sumo.trace import FcdTrace

@@ -28,7 +28,7 @@ function layout(scene) {
   const xs = [scene.road_m[0], scene.road_m[2], ...scene.gnodebs_m.map((g) => g[0])];
   const ys = [scene.road_m[1], scene.road_m[3], ...scene.gnodebs_m.map((g) => g[1])];
   const x0 = Math.min(...xs), x1 = Math.max(...xs), y0 = Math.min(...ys), y1 = Math.max(...ys);
-  const W = 1000, pad = 18, minH = 200, maxH = 560;
+  const W = 1000, pad = 18, minH = 300, maxH = 600;
   const bw = Math.max(x1 - x0, 1), bh = Math.max(y1 - y0, 1);
   let sx = (W - 2 * pad) / bw, sy = sx;
   if (bh * sy < minH - 2 * pad) sy = (minH - 2 * pad) / bh; // a thin road is stretched across
@@ -85,9 +85,11 @@ function mark(role, parent, x, y, fill) {
   if (role === "direct" || role === "raw") {
     return el("rect", { x: x - 6, y: y - 6, width: 12, height: 12, transform: `rotate(45 ${x} ${y})`, fill, stroke: "#000" }, parent);
   }
+  if (role === "member") return el("circle", { cx: x, cy: y, r: 6, fill, stroke: "#fff" }, parent);
+  // not planned: an open dot, its rim the version it prefers (dashed grey: no Step 1 report at all)
   const absent = role === "absent";
-  return el("circle", { cx: x, cy: y, r: role === "member" ? 6 : 5, fill: absent ? "none" : fill,
-    stroke: absent ? "#bbb" : role === "idle" ? "#1f77b4" : "#fff", "stroke-dasharray": absent ? "2 2" : "" }, parent);
+  return el("circle", { cx: x, cy: y, r: 5, fill: absent ? "none" : "#fff", stroke: absent ? "#aaa" : fill,
+    "stroke-width": 1.8, "stroke-dasharray": absent ? "2 2" : "" }, parent);
 }
 
 function drawRound(item) {
@@ -239,7 +241,7 @@ function drawLegend() {
   const add = (role, text) => {
     const span = document.createElement("span");
     const svg = el("svg", { width: 26, height: 22 }, span);
-    mark(role, svg, 13, 11, role === "idle" ? "#fff" : PALETTE[0]);
+    mark(role, svg, 13, 11, PALETTE[0]);
     span.appendChild(document.createTextNode(text));
     legend.appendChild(span);
   };
