@@ -81,7 +81,8 @@ def served(tmp_path):
     dashboards = []
 
     def start(directory: Path, **options) -> Dashboard:
-        dashboard = Dashboard(directory, "127.0.0.1:0", say=lambda line: None, **options)
+        options.setdefault("say", lambda line: None)
+        dashboard = Dashboard(directory, "127.0.0.1:0", **options)
         dashboard.start()
         dashboards.append(dashboard)
         return dashboard
@@ -265,8 +266,11 @@ def test_a_page_elsewhere_cannot_read_a_loopback_view(tmp_path, served):
 
 
 def test_an_access_token_once_in_the_url_then_as_a_cookie(tmp_path, served):
-    dashboard = served(write_run(tmp_path / "run"), token="s3cret-token")
+    said: list[str] = []
+    dashboard = served(write_run(tmp_path / "run"), token="s3cret-token", say=said.append)
     assert dashboard.url.endswith("/?token=s3cret-token")
+    assert said[0] == f"live view of {tmp_path / 'run'}: {dashboard.url}"
+    assert said[1].startswith("warning: the live view serves plain HTTP off loopback")
     assert ask(dashboard, "GET", "/api/summary")[0] == 401
     assert ask(dashboard, "GET", "/api/summary?token=wrong")[0] == 401
     assert ask(dashboard, "GET", "/api/summary", {"Cookie": "cvfl_view_token=wrong"})[0] == 401
@@ -281,10 +285,10 @@ def test_an_access_token_once_in_the_url_then_as_a_cookie(tmp_path, served):
 def test_https_with_the_programs_certificate(tmp_path, served):
     pki.create(tmp_path / "pki", 1)
     files = pki.server_files(tmp_path / "pki")
-    dashboard = served(
-        write_run(tmp_path / "run"), https=True, token="t", tls=(files.cert.read_bytes(), files.key.read_bytes())
-    )
-    assert dashboard.url.startswith("https://127.0.0.1:")
+    said: list[str] = []
+    tls = (files.cert.read_bytes(), files.key.read_bytes())
+    dashboard = served(write_run(tmp_path / "run"), https=True, token="t", tls=tls, say=said.append)
+    assert dashboard.url.startswith("https://127.0.0.1:") and len(said) == 1  # no warning
     trusting = ssl.create_default_context(cafile=str(files.ca))
     status, headers, _ = ask(dashboard, "GET", "/?token=t", context=trusting)
     assert status == 303 and "Secure" in headers["set-cookie"]

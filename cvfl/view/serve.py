@@ -143,6 +143,11 @@ class Dashboard:
             f"?token={self.token}" if self.token else ""
         )
         self.say(f"live view of {self.directory}: {self.url}")
+        if self.token and not self.https:
+            self.say(
+                "warning: the live view serves plain HTTP off loopback: its token and the run cross the network in "
+                "clear (trusted networks only, or keep it on loopback behind an SSH tunnel; docs/view.md)"
+            )
         return self.url
 
     def stop(self) -> None:
