@@ -325,6 +325,24 @@ def test_the_scene_of_a_parking_lot_is_its_lot(tmp_path):
     assert scene["lanes"] == [] and scene["lot_m"] == [900.0, 25.0, 1100.0, 125.0] and scene["cell_radius_m"] is None
 
 
+@pytest.mark.slow  # builds the bundled SUMO freeway at first use (cached)
+def test_the_scene_of_a_sumo_run_comes_from_its_config_without_starting_sumo(tmp_path, monkeypatch):
+    from cvfl.world.sumo import trace
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("SUMO was started to draw a road")
+
+    monkeypatch.setattr(trace.LiveSumo, "__init__", refuse)
+    directory = tmp_path / "run"
+    directory.mkdir()
+    overrides = ("world.gnodebs=500,0; 1500,0", "world.cell_radius_m=600")
+    dump_config(blobs_config(*overrides, scenario="sumo-freeway", vehicles=K), directory / "config.toml")
+    scene = scene_json(directory)
+    assert scene["gnodebs_m"] == [[500.0, 0.0], [1500.0, 0.0]] and scene["cell_radius_m"] == 600.0
+    assert len(scene["lanes"]) == 6  # the bundled freeway's 2 × 3 lanes, read from its network
+    assert scene["road_m"][2] - scene["road_m"][0] == pytest.approx(2000.0)
+
+
 # --- the event stream -------------------------------------------------------------------------------------------
 
 

@@ -150,8 +150,8 @@ function drawFleet(item) {
   if (s) {
     const lost = {};
     s.outcome.forEach((o, k) => { if (o === "lost") lost[s.cause[k] || "?"] = (lost[s.cause[k] || "?"] || 0) + 1; });
-    rows.push(["joined (in the fleet)", s.role.length - count(s.role, ["absent"])],
-      ["reporting (Step 1)", m.n_reporting ?? s.role.length - count(s.role, ["absent"])],
+    rows.push(["fleet (run.vehicles)", s.role.length],
+      ["reporting (Step 1)", s.role.length - count(s.role, ["absent"])], ["no report", count(s.role, ["absent"])],
       ["cluster-heads", count(s.role, ["head"])], ["members", count(s.role, ["member"])],
       ["direct / raw uploaders", count(s.role, ["direct", "raw"])], ["updates received", count(s.outcome, ["received"])],
       ["updates lost", count(s.outcome, ["lost"])],
