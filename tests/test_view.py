@@ -262,7 +262,9 @@ def test_a_page_elsewhere_cannot_read_a_loopback_view(tmp_path, served):
     # DNS rebinding: evil.example resolving to 127.0.0.1 sends its own name as Host
     dashboard = served(write_run(tmp_path / "run"))
     assert ask(dashboard, "GET", "/api/summary", {"Host": "evil.example"})[0] == 421
-    assert ask(dashboard, "GET", "/api/summary", {"Host": f"localhost:{port_of(dashboard)}"})[0] == 200
+    assert ask(dashboard, "GET", "/api/summary", {"Host": "127.0.0.1.evil.example"})[0] == 421
+    for host in (f"localhost:{port_of(dashboard)}", "127.0.0.2", f"[::1]:{port_of(dashboard)}"):
+        assert ask(dashboard, "GET", "/api/summary", {"Host": host})[0] == 200, host
 
 
 def test_an_access_token_once_in_the_url_then_as_a_cookie(tmp_path, served):

@@ -25,6 +25,7 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 
 from cvfl.view.files import RunReader
 from cvfl.view.scene import scene_json
+from cvfl.view.serve import is_loopback
 
 log = logging.getLogger("cvfl.view")
 
@@ -41,7 +42,6 @@ POLL_S = 0.5
 KEEPALIVE_S = 15.0
 COOKIE = "cvfl_view_token"
 NUMBER = re.compile(r"[0-9]{1,8}")
-LOOPBACK_HOSTS = frozenset({"127.0.0.1", "localhost", "[::1]", "::1"})
 HEADERS = {
     "Content-Security-Policy": "default-src 'self'; img-src 'self' data:; frame-ancestors 'none'; base-uri 'none'; "
     "form-action 'none'",
@@ -70,7 +70,7 @@ class Guard:
         request = Request(scope)
         if scope["method"] not in ("GET", "HEAD"):
             answer: Response = PlainTextResponse("read-only: GET and HEAD only\n", 405, {"Allow": "GET, HEAD"})
-        elif self.loopback and _host(request.headers.get("host", "")) not in LOOPBACK_HOSTS:
+        elif self.loopback and not is_loopback(_host(request.headers.get("host", "")).strip("[]")):
             answer = PlainTextResponse("this view answers on loopback names only\n", 421)
         elif self.token is not None and not self._admitted(request):
             given = request.query_params.get("token")
