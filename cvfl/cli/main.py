@@ -73,6 +73,7 @@ def simulate(
     resume: opt.Resume = False,
     force: opt.Force = False,
     fail_on_degraded: opt.FailOnDegraded = False,
+    workers: opt.Workers = None,
     dashboard: opt.DashboardAddress = None,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
@@ -95,6 +96,7 @@ def simulate(
         seed=seed,
     )
     from cvfl.simulation import run_simulation
+    from cvfl.vehicle.pool import default_workers
 
     label = run_label(cfg, f"{cfg.run.dataset}-{cfg.run.model}", *(["shift"] if cfg.run.shift else []))
     with opt.dashboard(dashboard, out), _progress(quiet) as progress:
@@ -105,7 +107,7 @@ def simulate(
                 bar, advance=1, acc=f"{m['test_accuracy']:.3f}", heads=m["n_cluster_heads"], part=m["n_participants"]
             )
 
-        history, summary = run_simulation(cfg, out, on_round, mode=mode)
+        history, summary = run_simulation(cfg, out, on_round, mode=mode, workers=workers or default_workers())
     print_summary(summary, out, cfg)
     _refuse_if_degraded(summary, fail_on_degraded)
 
@@ -136,6 +138,7 @@ def launch(
         "at most 500.",
     ),
     fail_on_degraded: opt.FailOnDegraded = False,
+    metrics_listen: opt.MetricsListen = None,
     dashboard: opt.DashboardAddress = None,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
@@ -176,6 +179,8 @@ def launch(
                 progress.update(bar, description=f"joined {len(joined)}/{cfg.run.vehicles}")
             elif event["event"] == "started":
                 progress.update(bar, description=label)
+            elif event["event"] == "metrics":  # the server's --metrics-listen (docs/ops.md)
+                progress.console.print(f"metrics on http://{event['address']}/metrics")
             if event["event"] == "round":
                 m = event["metrics"]
                 progress.update(
@@ -186,7 +191,10 @@ def launch(
                     part=m["n_participants"],
                 )
 
-        summary = run_launch(cfg, out, on_event, mode=mode, tls=not insecure, per_process=group)
+        server_args = ["--metrics-listen", metrics_listen] if metrics_listen else []
+        summary = run_launch(
+            cfg, out, on_event, mode=mode, tls=not insecure, per_process=group, extra_server_args=server_args
+        )
     print_summary(summary, out, cfg, "cvfl launch")
     _refuse_if_degraded(summary, fail_on_degraded)
 

@@ -46,6 +46,14 @@ TimeScale = Annotated[
 Out = Annotated[
     Path, typer.Option(help="Output directory: config.toml, metrics.jsonl, rounds.jsonl, summary.json, checkpoint.npz.")
 ]
+Workers = Annotated[
+    int | None,
+    typer.Option(
+        min=1,
+        help="Processes the vehicles' training and Step 1 evaluations run on, one torch thread each (default: the "
+        "machine's cores; the metrics are the same for every number).",
+    ),
+]
 RunOut = Annotated[
     Path | None,
     typer.Option(
@@ -97,6 +105,19 @@ DashboardAddress = Annotated[
 
 
 # --tls-dir, --tls-ca, --tls-cert, --tls-key, --tls-crl, --insecure: tls_material's first six arguments
+MetricsListen = Annotated[
+    str | None,
+    typer.Option(
+        help="Serve Prometheus metrics over HTTP on HOST:PORT (/metrics, GET only; PORT alone: loopback; docs/ops.md)."
+    ),
+]
+HealthListen = Annotated[
+    str | None,
+    typer.Option(
+        help="Also answer grpc.health.v1 Check in plaintext on HOST:PORT, and nothing else there (Kubernetes' "
+        "grpc probe, Docker's HEALTHCHECK; docs/ops.md)."
+    ),
+]
 TlsOptions = tuple[Path | None, Path | None, Path | None, Path | None, Path | None, bool]
 
 
