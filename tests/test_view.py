@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from cvfl.core.config import dump_config
-from cvfl.core.errors import ConfigError, CvflError
+from cvfl.core.errors import ConfigError, CvflError, PortBusy
 from cvfl.transport import pki
 from cvfl.view.app import MAX_ROUNDS_PER_ANSWER
 from cvfl.view.files import JsonLines, RunReader, check_state, split_lines
@@ -311,6 +311,15 @@ def test_who_may_look_depends_on_the_address():
     for bad in ("8080", "127.0.0.1", "127.0.0.1:http", ":8080", "127.0.0.1:70000"):
         with pytest.raises(ConfigError, match="--dashboard takes HOST:PORT"):
             parse_address(bad)
+
+
+def test_a_busy_address_is_one_line(tmp_path):
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with pytest.raises(PortBusy, match=f"cannot listen on 127.0.0.1:{port}: Address already in use"):
+            Dashboard(write_run(tmp_path / "run"), f"127.0.0.1:{port}", say=lambda line: None).start()
 
 
 def test_a_missing_extra_is_one_line_naming_it(monkeypatch):

@@ -11,6 +11,7 @@ from __future__ import annotations
 import ipaddress
 import os
 import secrets
+import socket
 import sys
 import tempfile
 import threading
@@ -19,7 +20,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from cvfl.core.errors import ConfigError, CvflError
+from cvfl.core.errors import ConfigError, CvflError, PortBusy
 
 if TYPE_CHECKING:
     import ssl
@@ -128,16 +129,19 @@ class Dashboard:
         config.load()
         if self.https and self.tls is not None:
             config.ssl = _ssl_context(*self.tls)
+        listening = self._bind()  # here, not in uvicorn's thread: a busy address is one line, before the run
+        port = listening.getsockname()[1]
         server = uvicorn.Server(config)
         self._server = server
-        self._thread = threading.Thread(target=server.run, name="cvfl-view", daemon=True)
+        self._thread = threading.Thread(
+            target=server.run, kwargs={"sockets": [listening]}, name="cvfl-view", daemon=True
+        )
         self._thread.start()
         deadline = time.monotonic() + START_TIMEOUT_S
         while not server.started:
             if not self._thread.is_alive() or time.monotonic() > deadline:
-                raise CvflError(f"the live view could not listen on {self.host}:{self.port} (in use, or not here?)")
+                raise PortBusy(f"the live view did not start on {self.host}:{port}")
             time.sleep(0.02)
-        port = server.servers[0].sockets[0].getsockname()[1]
         shown = f"[{self.host}]" if ":" in self.host else self.host
         self.url = f"{'https' if self.https else 'http'}://{shown}:{port}/" + (
             f"?token={self.token}" if self.token else ""
@@ -149,6 +153,24 @@ class Dashboard:
                 "clear (trusted networks only, or keep it on loopback behind an SSH tunnel; docs/view.md)"
             )
         return self.url
+
+    def _bind(self) -> socket.socket:
+        """Return a socket bound to the view's address; PortBusy in one line if it cannot be."""
+        try:
+            family = socket.getaddrinfo(self.host, self.port, type=socket.SOCK_STREAM)[0][0]
+            listening = socket.socket(family, socket.SOCK_STREAM)
+        except OSError as exc:
+            raise PortBusy(f"the live view cannot listen on {self.host}:{self.port}: {exc.strerror or exc}") from None
+        try:
+            listening.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            listening.bind((self.host, self.port))
+        except OSError as exc:
+            listening.close()
+            raise PortBusy(
+                f"the live view cannot listen on {self.host}:{self.port}: {exc.strerror or exc} (another --dashboard "
+                "or cvfl view there? port 0 takes any free one)"
+            ) from None
+        return listening
 
     def stop(self) -> None:
         """Stop serving (open streams are closed); wait for the thread a bounded time."""
