@@ -468,3 +468,17 @@ def test_a_run_started_over_resets_the_stream(tmp_path, served):
         assert name == "round" and item["round"] == 1
     finally:
         stream.close()
+
+
+def test_a_view_that_stops_ends_its_streams_whole(tmp_path, served):
+    dashboard = served(write_run(tmp_path / "run", rounds=1, finished=False))
+    stream = Stream(dashboard)
+    try:
+        assert stream.event()[0] == "round"
+        started = time.monotonic()
+        dashboard.stop()  # the run's process ends
+        assert stream.event() == ("end", {"summary": False})  # the page stops reconnecting
+        assert b"0\r\n\r\n" in stream.buffer + stream.sock.recv(1024)  # the chunked body's end: a whole response
+        assert time.monotonic() - started < 5
+    finally:
+        stream.close()

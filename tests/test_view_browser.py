@@ -136,5 +136,8 @@ def test_the_page_follows_a_launched_run_and_shows_what_it_wrote(launched):
         assert "on" not in (driver.find_element("id", "live").get_attribute("class") or "")
         driver.find_element("id", "live").click()
         assert shown(driver)[0] == ROUNDS
+        # no script error, no 404: only the scene's 503s while the run had no config.toml yet (the page retries)
+        errors = [e["message"] for e in driver.get_log("browser") if e["level"] == "SEVERE"]
+        assert [m for m in errors if not ("/api/scene" in m and "status of 503" in m)] == []
     finally:
         driver.quit()

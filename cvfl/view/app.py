@@ -13,6 +13,7 @@ import json
 import logging
 import re
 import secrets
+import threading
 from collections.abc import AsyncIterator
 from pathlib import Path
 
@@ -143,8 +144,14 @@ def create_app(
     https: bool = False,
     max_streams: int = MAX_STREAMS,
     poll_s: float = POLL_S,
+    closing: threading.Event | None = None,
 ) -> ASGIApp:
-    """Return the view of the run in ``directory`` as an ASGI app (see the module's docstring)."""
+    """Return the view of the run in ``directory`` as an ASGI app (see the module's docstring).
+
+    Once ``closing`` is set, every open stream sends an ``end`` event and ends (the page then stops
+    reconnecting): the server can stop with every response complete.
+    """
+    closing = closing or threading.Event()
     reader = RunReader(directory, min_interval_s=poll_s * 0.8)
     pages = {path: ((STATIC / name).read_bytes(), kind) for path, (name, kind) in PAGES.items()}
     streams = {"open": 0}
@@ -204,7 +211,7 @@ def create_app(
         sent: dict[int, tuple[bool, bool]] = {}
         generation, version, summary_sent, quiet_s = reader.generation, -1, None, 0.0
         yield b"retry: 2000\n\n"
-        while True:
+        while not closing.is_set():
             reader.refresh()
             if reader.generation != generation:  # a file started over: the page reads everything again
                 generation, sent, version, summary_sent, first = reader.generation, {}, -1, None, 1
@@ -225,6 +232,7 @@ def create_app(
                 yield b": keep-alive\n\n"
             await asyncio.sleep(poll_s)
             quiet_s += poll_s
+        yield _event("end", {"summary": reader.summary is not None})
 
     app = Starlette(
         routes=[

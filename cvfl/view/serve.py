@@ -99,6 +99,7 @@ class Dashboard:
         self.say = say or (lambda line: print(line, file=sys.stderr, flush=True))
         self._server: uvicorn.Server | None = None
         self._thread: threading.Thread | None = None
+        self._closing = threading.Event()
         self.url = ""
 
     def __enter__(self) -> Dashboard:
@@ -115,7 +116,15 @@ class Dashboard:
         from cvfl.view.app import create_app
 
         streams = {} if self.max_streams is None else {"max_streams": self.max_streams}
-        app = create_app(self.directory, token=self.token, loopback=is_loopback(self.host), https=self.https, **streams)
+        self._closing = threading.Event()
+        app = create_app(
+            self.directory,
+            token=self.token,
+            loopback=is_loopback(self.host),
+            https=self.https,
+            closing=self._closing,
+            **streams,
+        )
         config = uvicorn.Config(
             app,
             host=self.host,
@@ -125,6 +134,7 @@ class Dashboard:
             lifespan="off",
             limit_concurrency=64,  # the streams' cap is 32: the rest is room for the page and its API calls
             timeout_keep_alive=5,
+            timeout_graceful_shutdown=3,  # the streams end within a poll of closing; a stuck client is cut
         )
         config.load()
         if self.https and self.tls is not None:
@@ -175,6 +185,7 @@ class Dashboard:
     def stop(self) -> None:
         """Stop serving (open streams are closed); wait for the thread a bounded time."""
         if self._server is not None:
+            self._closing.set()  # the open streams send "end" and finish: browsers do not reconnect
             self._server.should_exit = True
         if self._thread is not None:
             self._thread.join(STOP_TIMEOUT_S)

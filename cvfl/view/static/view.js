@@ -9,7 +9,7 @@ const ROLE_TEXT = {
   head: "cluster-head", member: "member", direct: "direct upload", raw: "raw update (Step 5)",
   idle: "reported, no role", absent: "no report",
 };
-const state = { scene: null, rounds: new Map(), shown: 0, following: true, summary: null, generation: null };
+const state = { scene: null, rounds: new Map(), shown: 0, following: true, summary: null, generation: null, lastSeen: 0, ended: false };
 const $ = (id) => document.getElementById(id);
 
 function el(name, attrs, parent, text) {
@@ -318,13 +318,21 @@ function drawStatus() {
     const final = $("final-accuracy");
     final.textContent = fmt(100 * s.final_test_accuracy, 2) + " %";
     final.dataset.value = String(s.final_test_accuracy);
+  } else if (state.ended) {
+    status.textContent = "the view stopped before the run's summary";
+    status.className = "badge";
   } else {
-    status.textContent = state.following ? `live: waiting for round ${latest() + 1}` : "live (not following)";
+    const total = state.scene ? state.scene.run.rounds : 0;
+    const ago = state.lastSeen ? ` (round ${latest()} came ${Math.round((Date.now() - state.lastSeen) / 1000)} s ago)` : "";
+    status.textContent = latest() >= total && total
+      ? "live: the last round is in, the summary not yet"
+      : (state.following ? `live: waiting for round ${latest() + 1}` : "live (not following)") + ago;
     status.className = "badge live";
   }
 }
 
 function merge(item) {
+  if (!state.rounds.has(item.round)) state.lastSeen = Date.now();
   state.rounds.set(item.round, item);
   if (state.following) show(latest());
   else drawCharts();
@@ -366,6 +374,11 @@ function follow() {
   stream.addEventListener("round", (e) => merge(JSON.parse(e.data)));
   stream.addEventListener("summary", (e) => { state.summary = JSON.parse(e.data); drawStatus(); });
   stream.addEventListener("reset", () => { state.rounds.clear(); state.summary = null; stream.close(); start(); });
+  stream.addEventListener("end", () => {  // the view stops (the run's process ends): nothing to reconnect to
+    stream.close();
+    state.ended = true;
+    drawStatus();
+  });
   stream.onerror = () => { if (!state.summary) $("status").textContent = "reconnecting"; };
 }
 
@@ -404,4 +417,5 @@ document.addEventListener("DOMContentLoaded", () => {
     if (e.key === "ArrowRight") step(1);
   });
   start();
+  setInterval(() => { if (state.scene && !state.summary) drawStatus(); }, 1000);
 });
