@@ -482,3 +482,16 @@ def test_a_view_that_stops_ends_its_streams_whole(tmp_path, served):
         assert time.monotonic() - started < 5
     finally:
         stream.close()
+
+
+def test_the_page_is_packaged():
+    # a wheel holds only the package data pyproject.toml names: the page must be among it
+    from cvfl.core.config import tomllib  # tomli where Python is 3.10
+
+    root = Path(__file__).resolve().parents[1]
+    patterns = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["cvfl.view"]
+    static = root / "cvfl" / "view" / "static"
+    packaged = {p for pattern in patterns for p in (root / "cvfl" / "view").glob(pattern)}
+    assert {"index.html", "view.js", "view.css"} <= {p.name for p in static.iterdir()} and set(
+        static.iterdir()
+    ) <= packaged
