@@ -165,3 +165,22 @@ def bench_launch(
     cfg = load_config(None, set_ or [], vehicles=vehicles, rounds=rounds, seed=seed)
     result = run_networked_bench(cfg, per_process_count(per_process, vehicles), baseline_per_process)
     print_key_values(f"networked vs in-process: {vehicles} vehicles, {rounds} rounds", result)
+
+
+@bench_app.command("observe")
+def bench_observe(
+    vehicles: int = typer.Option(30, help="Vehicles of each run."),
+    rounds: int = typer.Option(16, help="Rounds of each run (round 1 is left out: warm-up)."),
+    pairs: int = typer.Option(3, min=1, help="Plain and watched runs of each (alternated A B B A …)."),
+    transport: str = typer.Option("launch", help="launch (view, metrics and tracking) or simulate (view, tracking)."),
+    seed: int = typer.Option(0),
+    set_: opt.Set = None,
+) -> None:
+    """What watching a run costs a round: --dashboard with a client, --metrics-listen scraped, both tracking stores."""
+    from cvfl.bench.observe import run_observe_bench
+
+    cfg = load_config(None, set_ or [], vehicles=vehicles, rounds=rounds, seed=seed)
+    result = run_observe_bench(cfg, pairs, transport)
+    print_key_values(f"watched vs plain {transport} runs: {vehicles} vehicles, {rounds} rounds", result)
+    if not result["same_non_timing_metrics"]:
+        raise RunsFailed("a watched run's metrics differ from the plain run's: watching changed the run")
