@@ -97,7 +97,8 @@ def _timed_run(command: list[str], out: Path, timeout_s: float) -> tuple[list[fl
                 raise RuntimeError(f"{command[:3]} did not finish in {timeout_s:.0f} s")
             time.sleep(POLL_S)
         if process.returncode != 0:
-            raise RuntimeError(f"{' '.join(command[:4])} … exited {process.returncode}: {process.stderr.read()[-400:]}")
+            said = process.stderr.read()[-400:] if process.stderr is not None else ""
+            raise RuntimeError(f"{' '.join(command[:4])} … exited {process.returncode}: {said}")
     finally:
         if process.poll() is None:
             process.kill()
