@@ -81,7 +81,9 @@ def _timed_run(command: list[str], out: Path, timeout_s: float) -> tuple[list[fl
     landed: list[float] = []
     seen = 0
     started = time.monotonic()
-    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    said = out.with_suffix(".stderr")  # a file, not a pipe: a run that logs much never blocks on it
+    with open(said, "w") as stderr:
+        process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=stderr)
     try:
         while True:
             finished = process.poll() is not None
@@ -97,8 +99,8 @@ def _timed_run(command: list[str], out: Path, timeout_s: float) -> tuple[list[fl
                 raise RuntimeError(f"{command[:3]} did not finish in {timeout_s:.0f} s")
             time.sleep(POLL_S)
         if process.returncode != 0:
-            said = process.stderr.read()[-400:] if process.stderr is not None else ""
-            raise RuntimeError(f"{' '.join(command[:4])} … exited {process.returncode}: {said}")
+            tail = said.read_text()[-400:]
+            raise RuntimeError(f"{' '.join(command[:4])} … exited {process.returncode}: {tail}")
     finally:
         if process.poll() is None:
             process.kill()
