@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import typer
 from rich.table import Table
 
+from cvfl.bench.peers.rows import ROWS as PEERS_ROWS
 from cvfl.cli import options as opt
 from cvfl.cli.output import out_console, print_key_values
 from cvfl.core.config import load_config
@@ -165,3 +168,44 @@ def bench_launch(
     cfg = load_config(None, set_ or [], vehicles=vehicles, rounds=rounds, seed=seed)
     result = run_networked_bench(cfg, per_process_count(per_process, vehicles), baseline_per_process)
     print_key_values(f"networked vs in-process: {vehicles} vehicles, {rounds} rounds", result)
+
+
+@bench_app.command("peers")
+def bench_peers(
+    clients: int = typer.Option(30, min=1, help="Clients (vehicles), each with its Fashion-MNIST shards."),
+    per_round: int = typer.Option(6, min=1, help="Clients sampled each round."),
+    rounds: int = typer.Option(30, min=1, help="Rounds."),
+    seed: int = typer.Option(0),
+    rows: str = typer.Option("all", help="Rows to run, comma-separated, or all: " + ", ".join(PEERS_ROWS) + "."),
+    out: Path = typer.Option(Path("runs/peers"), help="Directory of the workload, the rows' logs and peers.json."),
+    timeout_s: float = typer.Option(3600.0, min=1, help="Bound on each row, in seconds (then it is ended)."),
+) -> None:
+    """Run one FedAvg workload in plain PyTorch, cvfl simulate, cvfl launch and Flower; check it is one computation."""
+    from cvfl.bench.peers.harness import run_peers_bench
+    from cvfl.bench.peers.report import HEADER, figure, markdown, ratio_lines, table_rows
+
+    chosen = list(PEERS_ROWS) if rows == "all" else [r.strip() for r in rows.split(",") if r.strip()]
+    unknown = [r for r in chosen if r not in PEERS_ROWS]
+    if unknown or not chosen:
+        raise typer.BadParameter(f"unknown rows {unknown}; choose among {', '.join(PEERS_ROWS)}", param_hint="--rows")
+    if per_round > clients:
+        raise typer.BadParameter(f"{per_round} clients a round of {clients}", param_hint="--per-round")
+
+    def progress(row: dict) -> None:
+        out_console.print(f"{row['row']}: {row['status']}" + (f", {row['reason']}" if "reason" in row else ""))
+
+    report = run_peers_bench(clients, per_round, rounds, seed, chosen, out, timeout_s, on_row=progress)
+    table = Table(title=f"cvfl bench peers: {clients} clients, {per_round} a round, {rounds} rounds, seed {seed}")
+    for column in HEADER:
+        table.add_column(column, justify="left" if column in ("row", "verdict") else "right")
+    for cells in table_rows(report, long_names=False):
+        table.add_row(*cells)
+    out_console.print(table)
+    for line in ratio_lines(report):
+        out_console.print(line)
+    (out / "peers.md").write_text(markdown(report))
+    figure(report, out / "peers.png")
+    out_console.print(f"saved {out / 'peers.json'}, {out / 'peers.md'}, {out / 'peers.png'}")
+    failed = [r["row"] for r in report["rows"] if r["status"] == "failed"]
+    if failed:
+        raise RunsFailed(f"rows that failed: {', '.join(failed)}")
