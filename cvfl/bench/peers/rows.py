@@ -42,10 +42,11 @@ class Command:
     env: dict[str, str]
 
 
-def row_command(row: str, workload: Path, result: Path) -> Command | str:
+def row_command(row: str, workload: Path, result: Path, timeout_s: float = 3600.0) -> Command | str:
     """Return the command of ``row`` writing ``result``, or why it cannot start (one line)."""
     env = dict(os.environ)
     env["PYTHONHASHSEED"] = "0"
+    env["CVFL_PEERS_TIMEOUT"] = str(timeout_s)  # Flower's waits: the row's bound
     if row == "plain-pytorch":
         return Command([sys.executable, str(PLAIN), str(workload), str(result)], env)
     if row in ("cvfl-simulate", "cvfl-simulate-w2", "cvfl-launch"):
@@ -70,7 +71,7 @@ def run_row(row: str, workload: Path, directory: Path, timeout_s: float) -> dict
     """Return one row's measurements (or why it was skipped or failed); its log is ``directory/ROW.log``."""
     result = directory / f"{row}.json"
     result.unlink(missing_ok=True)
-    command = row_command(row, workload, result)
+    command = row_command(row, workload, result, timeout_s)
     if isinstance(command, str):
         return {"row": row, "status": "skipped", "reason": command}
     measured = run_measured(command.argv, timeout_s=timeout_s, log=directory / f"{row}.log", env=command.env)

@@ -31,6 +31,9 @@ def peers_config(clients: int, per_round: int, rounds: int, seed: int, overrides
     """Return the cvfl config of the workload (``overrides``: further ``--set`` items, after the workload's)."""
     sets = [f"run.algorithm={ALGORITHM}", f"run.clients_per_round={per_round}", "run.dataset=fmnist"]
     sets += [f"training.{key}={value}" for key, value in TRAINING.items()]
+    # weighted FedAvg by the true sample counts, as every other row: cvfl's bound on claimed counts (a
+    # defence, 3 × the round's median by default) would reweight a large shard
+    sets += ["aggregation.claim_cap=0"]
     return load_config(None, sets + list(overrides or []), vehicles=clients, rounds=rounds, seed=seed)
 
 
