@@ -1,7 +1,7 @@
 """`cvfl bench peers` as processes: each row a process tree, the same accuracy curve in all of them.
 
 cvfl's rows (plain PyTorch, cvfl simulate with one and two workers, cvfl launch over mTLS with a process
-per vehicle) on the real Fashion-MNIST, 6 clients, 2 a round, 2 rounds; Flower's two engines, in their
+per vehicle and grouped) on the real Fashion-MNIST, 6 clients, 2 a round, 2 rounds; Flower's two engines, in their
 own virtualenv (scripts/peers-env.sh, about 2.5 minutes to build), on the same workload. Where that
 virtualenv is not built the Flower test is skipped, saying so.
 """
@@ -18,11 +18,12 @@ pytestmark = [pytest.mark.slow, pytest.mark.fmnist]
 
 
 def test_cvfls_rows_run_the_reference_computation(tmp_path):
-    rows = ["plain-pytorch", "cvfl-simulate", "cvfl-simulate-w2", "cvfl-launch"]
+    rows = ["plain-pytorch", "cvfl-simulate", "cvfl-simulate-w2", "cvfl-launch", "cvfl-launch-auto"]
     report = run_peers_bench(6, 2, 2, 0, rows, tmp_path, timeout_s=600)
     assert [(r["row"], r["status"], r["verdict"]) for r in report["rows"]] == [(r, "ran", SAME) for r in rows]
-    launch = report["rows"][3]
+    launch, grouped = report["rows"][3], report["rows"][4]
     assert launch["processes"] >= 7  # the server and a process per vehicle, all measured
+    assert grouped["processes"] < launch["processes"]  # 3 vehicles to a process on 2 cores
     assert all(r["n_lost"] == 0 and r["peak_pss_mib"] > 0 and r["cpu_s"] > 0 for r in report["rows"])
     ratio = {q["ratio"]: q for q in report["ratios"]}["simulate --workers 2 / plain PyTorch, per round"]
     assert ratio["value"] is not None  # printed by the command itself, from the same computation

@@ -181,7 +181,7 @@ def bench_peers(
     timeout_s: float = typer.Option(3600.0, min=1, help="Bound on each row, in seconds (then it is ended)."),
 ) -> None:
     """Run one FedAvg workload in plain PyTorch, cvfl simulate, cvfl launch and Flower; check it is one computation."""
-    from cvfl.bench.peers.harness import run_peers_bench
+    from cvfl.bench.peers.harness import DIFFERENT, run_peers_bench
     from cvfl.bench.peers.report import HEADER, figure, markdown, ratio_lines, table_rows
 
     chosen = list(PEERS_ROWS) if rows == "all" else [r.strip() for r in rows.split(",") if r.strip()]
@@ -207,5 +207,11 @@ def bench_peers(
     figure(report, out / "peers.png")
     out_console.print(f"saved {out / 'peers.json'}, {out / 'peers.md'}, {out / 'peers.png'}")
     failed = [r["row"] for r in report["rows"] if r["status"] == "failed"]
-    if failed:
-        raise RunsFailed(f"rows that failed: {', '.join(failed)}")
+    different = [r["row"] for r in report["rows"] if r.get("verdict") == DIFFERENT]
+    if failed or different:
+        raise RunsFailed(
+            "; ".join(
+                ([f"rows that failed: {', '.join(failed)}"] if failed else [])
+                + ([f"rows that ran a different computation: {', '.join(different)}"] if different else [])
+            )
+        )

@@ -3,15 +3,16 @@
 ``simulate WORKLOAD RESULT --workers N`` runs the workload in-process (:func:`cvfl.simulation.run_simulation`);
 ``launch WORKLOAD RESULT`` runs it as a server and one ``cvfl-vehicle`` process per vehicle over mutual
 TLS on loopback (:func:`cvfl.launch.launch`, ``per_process=1``: Flower's deployment engine runs one
-SuperNode per client). Either writes RESULT: the accuracy curve, when round 1 began and each round
-ended (``time.time()``), and the lost updates. The config is the workload's own (``workload.json``).
+SuperNode per client), or with ``--per-process auto`` as ``cvfl launch`` groups them by default.
+Either writes RESULT: the accuracy curve, when round 1 began and each round ended (``time.time()``),
+and the lost updates; a launch's run directory (its logs) is RESULT's name with ``-run``. The config
+is the workload's own (``workload.json``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import tempfile
 import time
 from pathlib import Path
 
@@ -37,9 +38,10 @@ def run_simulate(workload: Path, workers: int) -> dict:
     }
 
 
-def run_launch(workload: Path) -> dict:
-    """Return the row's result of ``cvfl launch`` over mutual TLS, one vehicle process per vehicle."""
-    from cvfl.launch import launch
+def run_launch(workload: Path, out: Path, per_process: str = "1") -> dict:
+    """Return the row's result of ``cvfl launch`` over mutual TLS, ``per_process`` vehicles to a ``cvfl-vehicle``
+    process (``cvfl launch --per-process``: a number, or ``auto``); the run's directory (logs, metrics) is ``out``."""
+    from cvfl.launch import launch, per_process_count
 
     started: list[float] = []
     ends: list[float] = []
@@ -52,8 +54,9 @@ def run_launch(workload: Path) -> dict:
             ends.append(time.time())
             history.append(event["metrics"])
 
-    with tempfile.TemporaryDirectory(prefix="cvfl-peers-launch-") as out:
-        launch(_config(workload), Path(out) / "run", on_event, tls=True, per_process=1)
+    config = _config(workload)
+    grouping = per_process_count(per_process, config.run.vehicles)
+    launch(config, out, on_event, tls=True, per_process=grouping, mode="force")
     return {
         "accuracy": [m["test_accuracy"] for m in history],
         "first_round_start": started[0] if started else float("nan"),
@@ -69,8 +72,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("workload", type=Path)
     parser.add_argument("result", type=Path)
     parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--per-process", default="1")
     args = parser.parse_args(argv)
-    result = run_simulate(args.workload, args.workers) if args.transport == "simulate" else run_launch(args.workload)
+    result = (
+        run_simulate(args.workload, args.workers)
+        if args.transport == "simulate"
+        else run_launch(args.workload, args.result.with_name(args.result.stem + "-run"), args.per_process)
+    )
     args.result.write_text(json.dumps(result))
 
 

@@ -4,7 +4,8 @@ The workload is written once from cvfl's own run of the config (:mod:`cvfl.bench
 then each row runs it as its own processes (:mod:`cvfl.bench.peers.rows`), one after another. A row
 whose accuracy curve is not the reference's (the plain PyTorch loop's, else the first row's) to 1e-6,
 or that lost an update, ran a different computation: it is reported as such, never as a speed, and
-enters no ratio. The ratios are those issue 28's acceptance names (:data:`RATIOS`).
+enters no ratio. The ratios are those issue 28's acceptance names (:data:`RATIOS`), for cvfl launch both
+with a process per vehicle and grouped as ``cvfl launch`` does by default (``--per-process auto``).
 """
 
 from __future__ import annotations
@@ -24,11 +25,15 @@ from cvfl.bench.peers.workload import peers_config, write_workload
 TOLERANCE = 1e-6
 SAME, DIFFERENT = "same computation", "different computation"
 
-# (name, numerator row, denominator row, measure, the acceptance's bound, what the bound means)
-RATIOS: tuple[tuple[str, str, str, str, float, str], ...] = (
-    ("launch / Flower deployment, per round", "cvfl-launch", "flower-deployment", "round_median_s", 0.1, "≤"),
-    ("launch / Flower deployment, start-up", "cvfl-launch", "flower-deployment", "startup_s", 0.1, "≤"),
-    ("launch / Flower deployment, peak PSS", "cvfl-launch", "flower-deployment", "peak_pss_mib", 0.25, "≤"),
+# (name, numerator row, denominator row, measure, the acceptance's bound, what the bound means); cvfl launch both with
+# a process per vehicle (as Flower's SuperNode per client) and grouped as cvfl launch does by default
+_LAUNCH = (("launch", "cvfl-launch"), ("launch --per-process auto", "cvfl-launch-auto"))
+_DEPLOYMENT = (("per round", "round_median_s", 0.1), ("start-up", "startup_s", 0.1), ("peak PSS", "peak_pss_mib", 0.25))
+RATIOS: tuple[tuple[str, str, str, str, float, str], ...] = tuple(
+    (f"{name} / Flower deployment, {what}", row, "flower-deployment", measure, bound, "≤")
+    for name, row in _LAUNCH
+    for what, measure, bound in _DEPLOYMENT
+) + (
     (
         "simulate --workers 2 / plain PyTorch, per round",
         "cvfl-simulate-w2",
@@ -42,7 +47,7 @@ RATIOS: tuple[tuple[str, str, str, str, float, str], ...] = (
         "cvfl-simulate-w2",
         "flower-simulation",
         "round_median_s",
-        1.0,
+        1,
         "<",
     ),
 )

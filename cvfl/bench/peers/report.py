@@ -66,6 +66,7 @@ def figure(report: dict, path: Path) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     fig, (times, curves) = plt.subplots(1, 2, figsize=(11, 4))
     for r in report["rows"]:
@@ -79,6 +80,8 @@ def figure(report: dict, path: Path) -> Path:
     times.set(xlabel="round", ylabel="wall time of the round (s)", yscale="log")
     times.set_title(f"{w['clients']} clients, {w['per_round']} a round, {w['rounds']} rounds")
     curves.set(xlabel="round", ylabel="test accuracy", title="accuracy curves (equal: the same computation)")
+    for axis in (times, curves):
+        axis.xaxis.set_major_locator(MaxNLocator(integer=True))
     times.legend(fontsize=7)
     curves.legend(fontsize=7)
     fig.tight_layout()

@@ -28,6 +28,7 @@ ROWS: dict[str, str] = {
     "cvfl-simulate": "cvfl simulate --workers 1",
     "cvfl-simulate-w2": "cvfl simulate --workers 2",
     "cvfl-launch": "cvfl launch over mTLS (a process per vehicle)",
+    "cvfl-launch-auto": "cvfl launch over mTLS (--per-process auto, its default)",
     "flower-simulation": "Flower simulation engine (Ray, a CPU per client actor)",
     "flower-deployment": "Flower deployment engine (SuperLink + a SuperNode per client)",
 }
@@ -49,9 +50,10 @@ def row_command(row: str, workload: Path, result: Path, timeout_s: float = 3600.
     env["CVFL_PEERS_TIMEOUT"] = str(timeout_s)  # Flower's waits: the row's bound
     if row == "plain-pytorch":
         return Command([sys.executable, str(PLAIN), str(workload), str(result)], env)
-    if row in ("cvfl-simulate", "cvfl-simulate-w2", "cvfl-launch"):
-        transport = "launch" if row == "cvfl-launch" else "simulate"
+    if row in ("cvfl-simulate", "cvfl-simulate-w2", "cvfl-launch", "cvfl-launch-auto"):
+        transport = "launch" if row.startswith("cvfl-launch") else "simulate"
         workers = ["--workers", "2"] if row == "cvfl-simulate-w2" else []
+        workers += ["--per-process", "auto"] if row == "cvfl-launch-auto" else []
         argv = [sys.executable, "-m", "cvfl.bench.peers.cvfl_row", transport, str(workload), str(result), *workers]
         return Command(argv, env)
     if row in FLOWER_ROWS:
