@@ -13,7 +13,10 @@ from cvfl.cli.output import out_console, print_key_values
 from cvfl.core.config import load_config
 from cvfl.core.errors import RunsFailed
 
-bench_app = typer.Typer(help="Benchmarks: matching solvers, scheduler, simulation overhead.", no_args_is_help=True)
+bench_app = typer.Typer(
+    help="Benchmarks: matching solvers, scheduler, simulation overhead, cvfl against plain PyTorch and Flower.",
+    no_args_is_help=True,
+)
 
 
 @bench_app.command("matching")
