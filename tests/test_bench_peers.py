@@ -19,7 +19,7 @@ from cvfl.bench.overhead import RecordingFleet
 from cvfl.bench.peers import plain
 from cvfl.bench.peers.flower_env import MARKER, flower_python
 from cvfl.bench.peers.harness import DIFFERENT, SAME, judge, ratios, run_peers_bench
-from cvfl.bench.peers.procs import run_measured
+from cvfl.bench.peers.procs import Tree, run_measured
 from cvfl.bench.peers.report import markdown, table_rows
 from cvfl.bench.peers.rows import run_row
 from cvfl.bench.peers.workload import peers_config, write_workload
@@ -249,7 +249,7 @@ def test_an_interrupted_bench_leaves_no_process_behind(tmp_path):
         import sys
         from pathlib import Path
         from cvfl.bench.peers.harness import _sigterm_as_interrupt
-        from cvfl.bench.peers.procs import run_measured
+        from cvfl.bench.peers.procs import Tree, run_measured
         with _sigterm_as_interrupt():
             run_measured([sys.executable, {str(script)!r}, {str(tmp_path / "pids")!r}], timeout_s=600,
                          log=Path({str(tmp_path / "log")!r}))
@@ -271,3 +271,19 @@ def test_the_workload_runs_the_cvfl_mlp(tiny):
     x = torch.rand(5, 784)
     torch.testing.assert_close(model(x), setup.model(x), rtol=0, atol=0)
     assert [tuple(p.shape) for p in model.parameters()] == [(64, 784), (64,), (64, 64), (64,), (10, 64), (10,)]
+
+
+def test_a_reused_pid_is_not_the_trees(tmp_path):
+    """A pid the tree saw once, now another program's (another start time), is neither counted nor signalled."""
+    bystander = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        leader = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"], start_new_session=True)
+        tree = Tree(leader.pid)
+        tree.seen[bystander.pid] = 0  # as if an ended process of the tree had had this pid
+        assert bystander.pid not in tree.members() and leader.pid in tree.members()
+        tree.kill()
+        assert leader.wait(timeout=10) is not None
+        assert bystander.poll() is None  # not ours: left alone
+    finally:
+        bystander.kill()
+        bystander.wait()

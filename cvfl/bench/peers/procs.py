@@ -36,14 +36,27 @@ class Measured:
     pids: set[int] = field(default_factory=set)
 
 
-def _stat(pid: int) -> tuple[int, int, int, float] | None:
-    """Return (ppid, pgid, sid, cpu seconds) of ``pid``, or None if it is gone."""
+@dataclass(frozen=True)
+class _Stat:
+    """One process as /proc/PID/stat shows it: its parent, group, session, state, CPU seconds and start time."""
+
+    ppid: int
+    pgid: int
+    sid: int
+    state: str
+    cpu_s: float
+    start: int  # clock ticks after boot: with the pid, the process's identity (pids are reused)
+
+
+def _stat(pid: int) -> _Stat | None:
+    """Return what /proc says of ``pid``, or None if it is gone."""
     try:
         raw = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
+        fields = raw[raw.rindex(")") + 2 :].split()  # after "pid (comm) "
+        cpu_s = (int(fields[11]) + int(fields[12])) / _TICKS
+        return _Stat(int(fields[1]), int(fields[2]), int(fields[3]), fields[0], cpu_s, int(fields[19]))
+    except (OSError, ValueError, IndexError):
         return None
-    fields = raw[raw.rindex(")") + 2 :].split()  # after "pid (comm) "
-    return int(fields[1]), int(fields[2]), int(fields[3]), (int(fields[11]) + int(fields[12])) / _TICKS
 
 
 def _pss_kib(pid: int) -> int:
@@ -57,60 +70,50 @@ def _pss_kib(pid: int) -> int:
 
 
 class Tree:
-    """The processes of one session leader: its session, and every descendant, as seen so far."""
+    """The processes of one session leader: its session, and every descendant, as seen so far.
+
+    A process is known by its pid and start time, so a pid the system gave to another program after one of
+    ours ended is never counted, nor signalled.
+    """
 
     def __init__(self, leader: int) -> None:
         self.leader = leader
-        self.seen: set[int] = {leader}
-        self.groups: set[int] = {leader}
+        self.seen: dict[int, int] = {}  # pid → start time
         self.cpu_s: dict[int, float] = {}
 
-    def members(self) -> list[int]:
-        """Return the live processes of the tree now (and remember them)."""
-        stats = {}
-        for entry in os.listdir("/proc"):
-            if entry.isdigit() and (s := _stat(int(entry))) is not None:
-                stats[int(entry)] = s
-        live = {p for p, s in stats.items() if s[2] == self.leader or p in self.seen}
+    def members(self) -> dict[int, _Stat]:
+        """Return the processes of the tree now, zombies included (and remember them)."""
+        stats = {int(e): st for e in os.listdir("/proc") if e.isdigit() and (st := _stat(int(e))) is not None}
+        live = {p for p, st in stats.items() if st.sid == self.leader or self.seen.get(p) == st.start}
         grew = True
         while grew:  # descendants that left the session (setsid) are still the tree's
-            extra = {p for p, s in stats.items() if s[0] in live and p not in live}
+            extra = {p for p, st in stats.items() if st.ppid in live and p not in live}
             live |= extra
             grew = bool(extra)
         for p in live:
-            self.seen.add(p)
-            self.groups.add(stats[p][1])
-            self.cpu_s[p] = stats[p][3]
-        return sorted(live)
+            self.seen[p] = stats[p].start
+            self.cpu_s[p] = stats[p].cpu_s
+        return {p: stats[p] for p in live}
+
+    def running(self) -> dict[int, _Stat]:
+        """Return the processes of the tree that still run (not zombies)."""
+        return {p: st for p, st in self.members().items() if st.state not in ("Z", "X")}
 
     def kill(self, grace_s: float = 3.0) -> None:
-        """End every process of the tree: SIGTERM to its groups, then SIGKILL to whatever is left."""
-        self.members()
-        for group in self.groups:
+        """End every process of the tree: SIGTERM to each of their process groups, then SIGKILL to what is left."""
+        for group in {st.pgid for st in self.running().values()}:
             try:
                 os.killpg(group, signal.SIGTERM)
             except (ProcessLookupError, PermissionError):
                 pass
         deadline = time.monotonic() + grace_s
-        while time.monotonic() < deadline and self.alive():
+        while time.monotonic() < deadline and self.running():
             time.sleep(0.05)
-        for pid in self.alive():
+        for pid in self.running():
             try:
                 os.kill(pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
-
-    def alive(self) -> list[int]:
-        """Return the processes seen that still run (zombies excluded)."""
-        found = []
-        for pid in self.seen:
-            try:
-                state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-            except (OSError, IndexError):
-                continue
-            if state not in ("Z", "X"):
-                found.append(pid)
-        return found
 
 
 def run_measured(
@@ -136,7 +139,7 @@ def run_measured(
     def sample() -> None:
         nonlocal peak_kib
         while not stop.is_set():
-            peak_kib = max(peak_kib, sum(_pss_kib(p) for p in tree.members()))
+            peak_kib = max(peak_kib, sum(_pss_kib(p) for p in tree.running()))
             stop.wait(period_s)
 
     sampler = threading.Thread(target=sample, name="pss-sampler", daemon=True)
