@@ -141,7 +141,13 @@ def test_a_curve_that_differs_is_a_different_computation_and_enters_no_ratio():
     }
     found = {q["ratio"]: q for q in ratios(rows)}
     assert found["simulate --workers 2 / plain PyTorch, per round"]["value"] is None
-    assert "cvfl-simulate-w2" in found["simulate --workers 2 / plain PyTorch, per round"]["why"]
+    assert (
+        found["simulate --workers 2 / plain PyTorch, per round"]["why"]
+        == "cvfl-simulate-w2 ran a different computation"
+    )
+    assert found["launch / Flower deployment, per round"]["why"] == (
+        "cvfl-launch ran a different computation; flower-deployment not in --rows"
+    )
     report = {"rows": rows, "ratios": ratios(rows)}
     line = next(cells for cells in table_rows(report) if cells[-1] == DIFFERENT)
     assert line[1:6] == ["–"] * 5  # no speed for it

@@ -84,6 +84,13 @@ def judge(rows: list[dict], reference: str = "plain-pytorch") -> list[dict]:
     return rows
 
 
+def _not_same(row: dict | None) -> str:
+    """Return why ``row`` gives no time to a ratio."""
+    if row is None:
+        return "not in --rows"
+    return {"skipped": "skipped", "failed": "failed"}.get(row["status"], "ran a different computation")
+
+
 def ratios(rows: list[dict]) -> list[dict]:
     """Return the acceptance's ratios between rows that ran the same computation (others: why not)."""
     by_name = {r["row"]: r for r in rows}
@@ -91,9 +98,9 @@ def ratios(rows: list[dict]) -> list[dict]:
     for name, top, bottom, measure, bound, relation in RATIOS:
         a, b = by_name.get(top), by_name.get(bottom)
         entry = {"ratio": name, "numerator": top, "denominator": bottom, "measure": measure, "bound": bound}
-        if a is None or b is None or a.get("verdict") != SAME or b.get("verdict") != SAME:
-            missing = [n for n, r in ((top, a), (bottom, b)) if r is None or r.get("verdict") != SAME]
-            found.append(entry | {"value": None, "why": f"{', '.join(missing)}: not run as the same computation"})
+        why = [f"{n} {_not_same(r)}" for n, r in ((top, a), (bottom, b)) if r is None or r.get("verdict") != SAME]
+        if why or a is None or b is None:
+            found.append(entry | {"value": None, "why": "; ".join(why)})
             continue
         value = float(a[measure]) / float(b[measure])
         met = value <= bound if relation == "≤" else value < bound
