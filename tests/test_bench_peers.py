@@ -293,3 +293,22 @@ def test_a_reused_pid_is_not_the_trees(tmp_path):
     finally:
         bystander.kill()
         bystander.wait()
+
+
+def test_a_row_whose_processes_pile_up_is_ended(tmp_path):
+    """More processes at once than the bound (Flower restarting ClientApps on a starved machine): ended, all of them."""
+    spawner = tmp_path / "spawner.py"
+    spawner.write_text(
+        "import subprocess, sys, time\n"
+        "children = [subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(600)']) for _ in range(8)]\n"
+        f"open({str(tmp_path / 'pids')!r}, 'w').write(' '.join(str(c.pid) for c in children))\n"
+        "time.sleep(600)\n"
+    )
+    started = time.monotonic()
+    measured = run_measured(
+        [sys.executable, str(spawner)], timeout_s=120, log=tmp_path / "log", period_s=0.1, max_processes=5
+    )
+    assert measured.overrun and not measured.timed_out and measured.returncode is None
+    assert time.monotonic() - started < 60
+    assert measured.most_processes > 5
+    assert not [p for p in _wait_for(tmp_path / "pids", 1) if _alive(p)]

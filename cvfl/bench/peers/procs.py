@@ -2,10 +2,12 @@
 
 :func:`run_measured` starts a command as the leader of a new session and process group, and every
 ``period_s`` sums the PSS (``/proc/PID/smaps_rollup``) of all its processes: the session's, and any
-descendant that left it. It ends them all however the row ends — done, failed, timed out or
-interrupted (Ctrl-C, SIGTERM): SIGTERM to each process group seen, then SIGKILL to whatever is left.
-CPU seconds are each process's user + system time as last sampled (so a process that ends between
-two samples loses at most ``period_s`` of it), or the leader's rusage with its reaped children if larger.
+descendant that left it. A sample that takes longer than a tenth of the period stretches it: the
+sampler, in the bench's own process, takes at most a tenth of a core. It ends them all however the
+row ends — done, failed, timed out or interrupted (Ctrl-C, SIGTERM): SIGTERM to each process group
+seen, then SIGKILL to whatever is left. CPU seconds are each process's user + system time as last
+sampled (so a process that ends between two samples loses at most a period of it), or the leader's
+rusage with its reaped children if larger.
 """
 
 from __future__ import annotations
@@ -34,6 +36,10 @@ class Measured:
     processes: int
     timed_out: bool = False
     pids: set[int] = field(default_factory=set)
+    samples: int = 0  # PSS samples taken
+    sampler_cpu_s: float = 0.0  # the sampler's own CPU time (in the bench's process, not the row's)
+    most_processes: int = 0  # the most of its processes that ran at once
+    overrun: bool = False  # ended because more than max_processes ran at once
 
 
 @dataclass(frozen=True)
@@ -124,8 +130,10 @@ def run_measured(
     env: dict[str, str] | None = None,
     cwd: Path | None = None,
     period_s: float = 0.2,
+    max_processes: int | None = None,
 ) -> Measured:
-    """Run ``command`` to its end (or ``timeout_s``) while sampling its processes; end them all, however it ends."""
+    """Run ``command`` to its end (or ``timeout_s``, or until more than ``max_processes`` of its processes run at
+    once) while sampling its processes; end them all, however it ends."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     started = time.time()
     with open(log, "wb") as sink:
@@ -136,20 +144,32 @@ def run_measured(
     peak_kib = 0
     stop = threading.Event()
 
+    samples, sampler_cpu_s, most = 0, 0.0, 0
+    overrun = threading.Event()
+
     def sample() -> None:
-        nonlocal peak_kib
+        nonlocal peak_kib, samples, sampler_cpu_s, most
         while not stop.is_set():
-            peak_kib = max(peak_kib, sum(_pss_kib(p) for p in tree.running()))
-            stop.wait(period_s)
+            tick = time.monotonic()
+            running = tree.running()
+            peak_kib = max(peak_kib, sum(_pss_kib(p) for p in running))
+            most = max(most, len(running))
+            if max_processes is not None and len(running) > max_processes:
+                overrun.set()
+            samples += 1
+            sampler_cpu_s = time.thread_time()
+            # every period_s, but the sampler takes at most a tenth of the time: with a hundred processes
+            # (Flower's deployment engine at 30 clients) one sample reads a hundred smaps_rollup files
+            stop.wait(max(period_s, 9 * (time.monotonic() - tick)))
 
     sampler = threading.Thread(target=sample, name="pss-sampler", daemon=True)
     sampler.start()
     timed_out = False
     try:
         deadline = time.monotonic() + timeout_s
-        while process.poll() is None and time.monotonic() < deadline:
+        while process.poll() is None and time.monotonic() < deadline and not overrun.is_set():
             time.sleep(0.05)
-        timed_out = process.poll() is None
+        timed_out = process.poll() is None and not overrun.is_set()
     finally:
         stop.set()
         sampler.join()
@@ -159,10 +179,14 @@ def run_measured(
     rusage = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)  # the leader and its reaped
     return Measured(
         started=started,
-        returncode=None if timed_out else process.returncode,
+        returncode=None if timed_out or overrun.is_set() else process.returncode,
         peak_pss_mib=peak_kib / 1024,
         cpu_s=max(sum(tree.cpu_s.values()), rusage),
         processes=len(tree.seen),
         timed_out=timed_out,
         pids=set(tree.seen),
+        samples=samples,
+        sampler_cpu_s=sampler_cpu_s,
+        most_processes=most,
+        overrun=overrun.is_set(),
     )

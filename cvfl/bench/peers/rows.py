@@ -69,6 +69,12 @@ def row_command(row: str, workload: Path, result: Path, timeout_s: float = 3600.
     raise ValueError(f"unknown row {row!r}; choose among {', '.join(ROWS)}")
 
 
+def process_bound(clients: int) -> int:
+    """Return the most processes a row may run at once: a SuperLink, a SuperNode and a ClientApp per client and
+    Flower's helpers fit; more is Flower restarting ClientApps on a starved machine, which would only starve it more."""
+    return 3 * clients + 20
+
+
 def run_row(row: str, workload: Path, directory: Path, timeout_s: float) -> dict:
     """Return one row's measurements (or why it was skipped or failed); its log is ``directory/ROW.log``."""
     result = directory / f"{row}.json"
@@ -76,17 +82,27 @@ def run_row(row: str, workload: Path, directory: Path, timeout_s: float) -> dict
     command = row_command(row, workload, result, timeout_s)
     if isinstance(command, str):
         return {"row": row, "status": "skipped", "reason": command}
-    measured = run_measured(command.argv, timeout_s=timeout_s, log=directory / f"{row}.log", env=command.env)
+    bound = process_bound(int(json.loads((workload / "workload.json").read_text())["clients"]))
+    log = directory / f"{row}.log"
+    measured = run_measured(command.argv, timeout_s=timeout_s, log=log, env=command.env, max_processes=bound)
     base = {
         "row": row,
         "peak_pss_mib": measured.peak_pss_mib,
         "cpu_s": measured.cpu_s,
         "processes": measured.processes,
+        "most_processes_at_once": measured.most_processes,
+        "pss_samples": measured.samples,
+        "sampler_cpu_s": measured.sampler_cpu_s,
         "wall_s": None,
     }
-    if measured.timed_out or measured.returncode != 0 or not result.is_file():
-        why = f"timed out after {timeout_s:.0f} s" if measured.timed_out else f"exit code {measured.returncode}"
-        return base | {"status": "failed", "reason": f"{why}; see {directory / (row + '.log')}"}
+    if measured.timed_out or measured.overrun or measured.returncode != 0 or not result.is_file():
+        if measured.overrun:
+            why = f"ended: more than {bound} of its processes ran at once"
+        elif measured.timed_out:
+            why = f"timed out after {timeout_s:.0f} s"
+        else:
+            why = f"exit code {measured.returncode}"
+        return base | {"status": "failed", "reason": f"{why}; see {log} and {directory}"}
     found = json.loads(result.read_text())
     ends = np.asarray(found["round_ends"], dtype=float)
     rounds = np.diff(np.concatenate([[found["first_round_start"]], ends]))

@@ -25,7 +25,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MessageType, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
 from flwr.serverapp import Grid, ServerApp
@@ -57,6 +56,8 @@ def _plain(path: str) -> Any:
 def _client_state(context: Context) -> tuple[Any, Any, Any, int]:
     """Return (plain, workload, model, partition id) of this node, loaded once per process."""
     if "workload" not in _CACHE:
+        import torch
+
         torch.set_num_threads(1)
         plain = _plain(_setting(context.run_config, "plain"))
         _CACHE["workload"] = plain.Workload(_setting(context.run_config, "workload"))
@@ -65,7 +66,9 @@ def _client_state(context: Context) -> tuple[Any, Any, Any, int]:
     return _CACHE["plain"], _CACHE["workload"], _CACHE["model"], int(context.node_config["partition-id"])
 
 
-def _shard(plain: Any, workload: Any, client: int) -> tuple[torch.Tensor, torch.Tensor]:
+def _shard(plain: Any, workload: Any, client: int) -> tuple[Any, Any]:
+    import torch
+
     shards = _CACHE["shards"]
     if client not in shards:
         if "train_images" not in _CACHE:
@@ -80,7 +83,7 @@ clientapp = ClientApp()
 
 @clientapp.query()
 def query(msg: Message, context: Context) -> Message:
-    """Say which of the workload's clients this node is."""
+    """Say which of the workload's clients this node is (torch is imported only by the processes that train)."""
     return Message(
         RecordDict({"metrics": MetricRecord({"partition-id": int(context.node_config["partition-id"])})}), reply_to=msg
     )
@@ -151,6 +154,8 @@ serverapp = ServerApp()
 @serverapp.main()
 def main(grid: Grid, context: Context) -> None:
     """Run the workload's rounds; write the accuracy curve and the rounds' end times to ``result``."""
+    import torch
+
     torch.set_num_threads(1)
     plain = _plain(_setting(context.run_config, "plain"))
     workload = plain.Workload(_setting(context.run_config, "workload"))
