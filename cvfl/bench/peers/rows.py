@@ -109,7 +109,10 @@ def run_row(row: str, workload: Path, directory: Path, timeout_s: float) -> dict
     return base | {
         "status": "ran",
         "accuracy": [float(a) for a in found["accuracy"]],
-        "startup_s": float(found["first_round_start"] - measured.started),
+        # less the harness's own work before round 1 that the framework would not do (Flower: asking each node
+        # which client it is)
+        "startup_s": float(found["first_round_start"] - measured.started - found.get("harness_s", 0.0)),
+        "harness_s": float(found.get("harness_s", 0.0)),
         "round_s": [float(r) for r in rounds],
         "round_median_s": float(np.median(rounds)) if len(rounds) else float("nan"),
         "round_max_s": float(np.max(rounds)) if len(rounds) else float("nan"),

@@ -133,19 +133,30 @@ class WorkloadFedAvg(FedAvg):
         return ArrayRecord([self.params]), None
 
 
-def _partitions(grid: Grid, clients: int, timeout_s: float) -> dict[int, int]:
-    """Return the node of each client, once all ``clients`` nodes are connected (a query to each)."""
+def _partitions(grid: Grid, clients: int, timeout_s: float) -> tuple[dict[int, int], float]:
+    """Return the node of each client, once all ``clients`` nodes are connected, and the seconds asking took.
+
+    Each node is asked its ``partition-id`` (a QUERY message: its SuperNode starts a ClientApp process for it),
+    as many nodes at a time as there are cores, so that the question does not starve the machine. This is the
+    harness's question, which a Flower run would not ask: its time is left out of Flower's start-up.
+    """
     deadline = time.monotonic() + timeout_s
     while len(list(grid.get_node_ids())) < clients:
         if time.monotonic() > deadline:
             raise RuntimeError(f"only {len(list(grid.get_node_ids()))} of {clients} nodes connected")
         time.sleep(0.1)
-    messages = [Message(RecordDict(), dst_node_id=n, message_type=MessageType.QUERY) for n in grid.get_node_ids()]
-    replies = list(grid.send_and_receive(messages, timeout=timeout_s))
-    node_of = {int(m.content["metrics"]["partition-id"]): m.metadata.src_node_id for m in replies if not m.has_error()}
+    asked = time.time()
+    nodes, node_of, batch = sorted(grid.get_node_ids()), {}, max(1, os.cpu_count() or 1)
+    for first in range(0, len(nodes), batch):
+        messages = [
+            Message(RecordDict(), dst_node_id=n, message_type=MessageType.QUERY) for n in nodes[first : first + batch]
+        ]
+        for reply in grid.send_and_receive(messages, timeout=max(1.0, deadline - time.monotonic())):
+            if not reply.has_error():
+                node_of[int(reply.content["metrics"]["partition-id"])] = reply.metadata.src_node_id
     if sorted(node_of) != list(range(clients)):
         raise RuntimeError(f"nodes of clients {sorted(node_of)} answered, expected 0..{clients - 1}")
-    return node_of
+    return node_of, time.time() - asked
 
 
 serverapp = ServerApp()
@@ -163,7 +174,7 @@ def main(grid: Grid, context: Context) -> None:
     indices, labels = workload.test()
     test_x = plain.features(plain.read_images(workload.meta["data_dir"], "test"), indices)
     test_y = torch.from_numpy(labels.astype(np.int64))
-    node_of = _partitions(grid, workload.clients, float(os.environ.get("CVFL_PEERS_TIMEOUT", "3600")))
+    node_of, asking_s = _partitions(grid, workload.clients, float(os.environ.get("CVFL_PEERS_TIMEOUT", "3600")))
     strategy = WorkloadFedAvg(plain, workload, node_of)
     curve: list[float] = []
     ends: list[float] = []
@@ -178,5 +189,11 @@ def main(grid: Grid, context: Context) -> None:
         return MetricRecord({"accuracy": curve[-1]})
 
     strategy.start(grid, ArrayRecord([workload.initial]), num_rounds=workload.rounds, evaluate_fn=evaluate)
-    result = {"accuracy": curve, "first_round_start": started[0], "round_ends": ends, "n_lost": 0}
+    result = {
+        "accuracy": curve,
+        "first_round_start": started[0],
+        "round_ends": ends,
+        "n_lost": 0,
+        "harness_s": asking_s,  # the partition query: left out of the start-up
+    }
     Path(_setting(context.run_config, "result")).write_text(json.dumps(result))
