@@ -40,10 +40,12 @@ def _free_port() -> int:
 class _Watchers:
     """One event-stream client of the live view and one scraper of the metrics endpoint, on threads."""
 
-    def __init__(self, dashboard: str, metrics: str | None) -> None:
+    def __init__(self, dashboard: str | None, metrics: str | None) -> None:
         self.stop = threading.Event()
         self.events = self.scrapes = 0
-        self.threads = [threading.Thread(target=self._follow, args=(dashboard,), daemon=True)]
+        self.threads = []
+        if dashboard is not None:
+            self.threads.append(threading.Thread(target=self._follow, args=(dashboard,), daemon=True))
         if metrics is not None:
             self.threads.append(threading.Thread(target=self._scrape, args=(metrics,), daemon=True))
         for thread in self.threads:
@@ -112,11 +114,25 @@ def _metrics(out: Path) -> list[dict]:
     return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
 
 
-def run_observe_bench(config: Config, pairs: int = 3, transport: str = "launch", timeout_s: float = 900.0) -> dict:
-    """Return the per-round cost of watching ``config``'s run over ``transport`` (``launch`` or ``simulate``):
-    ``pairs`` plain and ``pairs`` watched runs, alternated A B B A."""
+OBSERVERS = ("view", "metrics", "tracking")
+
+
+def run_observe_bench(
+    config: Config,
+    pairs: int = 3,
+    transport: str = "launch",
+    observers: tuple[str, ...] = OBSERVERS,
+    timeout_s: float = 900.0,
+) -> dict:
+    """Return the per-round cost of watching ``config``'s run over ``transport`` (``launch`` or ``simulate``) with
+    ``observers`` (of :data:`OBSERVERS`; metrics only with launch): ``pairs`` plain and ``pairs`` watched runs,
+    alternated A B B A."""
     if transport not in ("launch", "simulate"):
         raise ValueError(f"transport must be launch or simulate, got {transport!r}")
+    if not observers or set(observers) - set(OBSERVERS):
+        raise ValueError(f"observers are some of {', '.join(OBSERVERS)}, got {', '.join(observers) or 'none'}")
+    if "metrics" in observers and transport != "launch":
+        raise ValueError("--metrics-listen is the networked processes': observe metrics with transport launch")
     if config.run.rounds < 3:
         raise ValueError("observe needs at least 3 rounds: round 1 is warm-up, and a round's time is a difference")
     order = [watched for i in range(pairs) for watched in ((False, True) if i % 2 == 0 else (True, False))]
@@ -135,14 +151,16 @@ def run_observe_bench(config: Config, pairs: int = 3, transport: str = "launch",
             watchers = None
             if watched:
                 view, metrics = _free_port(), _free_port()
-                command += ["--dashboard", f"127.0.0.1:{view}"]
-                command += ["--set", f"tracking.tensorboard={Path(tmp) / 'tb'}"]
-                command += ["--set", f"tracking.mlflow=file:{Path(tmp) / 'mlruns'}"]
-                if transport == "launch":
+                if "view" in observers:
+                    command += ["--dashboard", f"127.0.0.1:{view}"]
+                if "tracking" in observers:
+                    command += ["--set", f"tracking.tensorboard={Path(tmp) / 'tb'}"]
+                    command += ["--set", f"tracking.mlflow=file:{Path(tmp) / 'mlruns'}"]
+                if "metrics" in observers:
                     command += ["--metrics-listen", f"127.0.0.1:{metrics}"]
                 watchers = _Watchers(
-                    f"http://127.0.0.1:{view}/api/events",
-                    f"http://127.0.0.1:{metrics}/metrics" if transport == "launch" else None,
+                    f"http://127.0.0.1:{view}/api/events" if "view" in observers else None,
+                    f"http://127.0.0.1:{metrics}/metrics" if "metrics" in observers else None,
                 )
             try:
                 landed, wall = _timed_run(command, out, timeout_s)
@@ -161,6 +179,7 @@ def run_observe_bench(config: Config, pairs: int = 3, transport: str = "launch",
     paired = watched_.mean(axis=0) / plain.mean(axis=0)  # per round, over the runs: the rounds' content cancels
     return {
         "transport": transport,
+        "observers": ",".join(observers),
         "vehicles": config.run.vehicles,
         "rounds": config.run.rounds,
         "runs_each": pairs,

@@ -11,7 +11,7 @@ from cvfl.bench.peers.rows import ROWS as PEERS_ROWS
 from cvfl.cli import options as opt
 from cvfl.cli.output import out_console, print_key_values
 from cvfl.core.config import load_config
-from cvfl.core.errors import RunsFailed
+from cvfl.core.errors import CvflError, RunsFailed
 
 bench_app = typer.Typer(
     help="Benchmarks: matching solvers, scheduler, simulation overhead, cvfl against plain PyTorch and Flower.",
@@ -178,15 +178,24 @@ def bench_observe(
     vehicles: int = typer.Option(30, help="Vehicles of each run."),
     rounds: int = typer.Option(16, help="Rounds of each run (round 1 is left out: warm-up)."),
     pairs: int = typer.Option(3, min=1, help="Plain and watched runs of each (alternated A B B A …)."),
-    transport: str = typer.Option("launch", help="launch (view, metrics and tracking) or simulate (view, tracking)."),
+    transport: str = typer.Option("launch", help="launch or simulate (which has no --metrics-listen)."),
+    observers: str = typer.Option(
+        "", help="Comma-separated, of view, metrics, tracking (default: all that the transport has)."
+    ),
     seed: int = typer.Option(0),
     set_: opt.Set = None,
 ) -> None:
     """What watching a run costs a round: --dashboard with a client, --metrics-listen scraped, both tracking stores."""
-    from cvfl.bench.observe import run_observe_bench
+    from cvfl.bench.observe import OBSERVERS, run_observe_bench
 
     cfg = load_config(None, set_ or [], vehicles=vehicles, rounds=rounds, seed=seed)
-    result = run_observe_bench(cfg, pairs, transport)
+    chosen = tuple(o.strip() for o in observers.split(",") if o.strip()) or tuple(
+        o for o in OBSERVERS if transport == "launch" or o != "metrics"
+    )
+    try:
+        result = run_observe_bench(cfg, pairs, transport, chosen)
+    except ValueError as error:
+        raise CvflError(str(error)) from None
     print_key_values(f"watched vs plain {transport} runs: {vehicles} vehicles, {rounds} rounds", result)
     if not result["same_non_timing_metrics"]:
         raise RunsFailed("a watched run's metrics differ from the plain run's: watching changed the run")
