@@ -13,6 +13,7 @@ def test_a_watched_run_is_followed_and_timed_against_the_plain_one():
     config = blobs_config("training.local_epochs=1", vehicles=6, rounds=4, seed=1)
     result = run_observe_bench(config, pairs=1, transport="simulate")
     assert result["same_non_timing_metrics"] is True
+    assert result["observers"] == "view,tracking"  # all that cvfl simulate has
     assert result["events_streamed"] >= 4  # the client saw the run's rounds as they came
     assert result["plain_s_per_round"] > 0 and result["watched_s_per_round"] > 0
     assert result["cost_pooled"] == pytest.approx(result["watched_s_per_round"] / result["plain_s_per_round"] - 1)
@@ -23,3 +24,7 @@ def test_too_few_rounds_and_an_unknown_transport_are_refused():
         run_observe_bench(blobs_config(rounds=2), transport="simulate")
     with pytest.raises(ValueError, match="launch or simulate"):
         run_observe_bench(blobs_config(rounds=4), transport="ray")
+    with pytest.raises(ValueError, match="with transport launch"):  # cvfl simulate serves no metrics
+        run_observe_bench(blobs_config(rounds=4), transport="simulate", observers=("metrics",))
+    with pytest.raises(ValueError, match="some of view, metrics, tracking"):
+        run_observe_bench(blobs_config(rounds=4), observers=("browser",))

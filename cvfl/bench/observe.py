@@ -121,14 +121,16 @@ def run_observe_bench(
     config: Config,
     pairs: int = 3,
     transport: str = "launch",
-    observers: tuple[str, ...] = OBSERVERS,
+    observers: tuple[str, ...] | None = None,
     timeout_s: float = 900.0,
 ) -> dict:
     """Return the per-round cost of watching ``config``'s run over ``transport`` (``launch`` or ``simulate``) with
-    ``observers`` (of :data:`OBSERVERS`; metrics only with launch): ``pairs`` plain and ``pairs`` watched runs,
-    alternated A B B A."""
+    ``observers`` (of :data:`OBSERVERS`; metrics only with launch; default: all that the transport has): ``pairs``
+    plain and ``pairs`` watched runs, alternated A B B A."""
     if transport not in ("launch", "simulate"):
         raise ValueError(f"transport must be launch or simulate, got {transport!r}")
+    if observers is None:
+        observers = tuple(o for o in OBSERVERS if transport == "launch" or o != "metrics")
     if not observers or set(observers) - set(OBSERVERS):
         raise ValueError(f"observers are some of {', '.join(OBSERVERS)}, got {', '.join(observers) or 'none'}")
     if "metrics" in observers and transport != "launch":

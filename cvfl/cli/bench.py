@@ -186,12 +186,10 @@ def bench_observe(
     set_: opt.Set = None,
 ) -> None:
     """What watching a run costs a round: --dashboard with a client, --metrics-listen scraped, both tracking stores."""
-    from cvfl.bench.observe import OBSERVERS, run_observe_bench
+    from cvfl.bench.observe import run_observe_bench
 
     cfg = load_config(None, set_ or [], vehicles=vehicles, rounds=rounds, seed=seed)
-    chosen = tuple(o.strip() for o in observers.split(",") if o.strip()) or tuple(
-        o for o in OBSERVERS if transport == "launch" or o != "metrics"
-    )
+    chosen = tuple(o.strip() for o in observers.split(",") if o.strip()) or None
     try:
         result = run_observe_bench(cfg, pairs, transport, chosen)
     except ValueError as error:
