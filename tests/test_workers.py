@@ -77,3 +77,23 @@ def test_the_jobs_run_in_the_workers_on_the_agents_they_inherited():
         results = pool.run(_where, [np.zeros(1)] * 3, [(v, ()) for v in range(4)])
     assert {v: r[1:] for v, r in results.items()} == {0: ("a", 3), 1: ("b", 3), 2: ("c", 3), 3: ("d", 3)}
     assert os.getpid() not in {r[0] for r in results.values()}
+
+
+def _holds(agent, model, versions, fd):
+    import os
+
+    try:
+        os.fstat(fd)
+    except OSError:
+        return False
+    return True
+
+
+def test_a_worker_never_holds_its_parents_run_directory(tmp_path):
+    # a flock lasts while any copy of its descriptor is open: a worker that kept one would keep a killed run's
+    # directory busy after its parent died
+    from cvfl.server.outputs import RunOutputs
+
+    with RunOutputs(tmp_path / "run") as outputs, WorkerPool([None], None, workers=1) as pool:
+        assert outputs._lock is not None
+        assert pool.run(_holds, [], [(0, (outputs._lock,))]) == {0: False}

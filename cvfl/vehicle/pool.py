@@ -50,7 +50,10 @@ class WorkerPool:
         context = multiprocessing.get_context("fork")  # the agents and their data sets, inherited, never pickled
         for _ in range(workers):
             ours, theirs = context.Pipe()
-            process = context.Process(target=_serve, args=(theirs, agents, model, threads), daemon=True)
+            # the earlier workers' parent ends go with the fork: the new worker closes them, so each worker sees
+            # the end of its pipe when the parent dies
+            others = list(self._connections)
+            process = context.Process(target=_serve, args=(theirs, agents, model, threads, others), daemon=True)
             process.start()
             theirs.close()
             self._connections.append(ours)
@@ -119,13 +122,30 @@ class WorkerPool:
         self.close()
 
 
-def _serve(connection: Connection, agents: Sequence[Any], model: Any, threads: int) -> None:
+def _die_with_parent() -> None:
+    """Ask Linux to kill this worker when its parent dies (prctl PR_SET_PDEATHSIG); elsewhere the pipe's end does."""
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _serve(
+    connection: Connection, agents: Sequence[Any], model: Any, threads: int, others: Sequence[Connection] = ()
+) -> None:
     """A worker's loop: keep the round's versions, run each job on its vehicle's agent, send back the result."""
     import signal
 
     import torch
 
+    for other in others:
+        other.close()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it closes the pool
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not the parent's handler: a terminated worker just ends
+    _die_with_parent()
     torch.set_num_threads(threads)
     versions: list[np.ndarray] = []
     while True:
