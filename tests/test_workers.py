@@ -79,14 +79,17 @@ def test_the_jobs_run_in_the_workers_on_the_agents_they_inherited():
     assert os.getpid() not in {r[0] for r in results.values()}
 
 
-def _holds(agent, model, versions, fd):
+def _holds(agent, model, versions, path):
+    """Return whether this process has a descriptor open on ``path``."""
     import os
 
-    try:
-        os.fstat(fd)
-    except OSError:
-        return False
-    return True
+    opened = []
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            opened.append(os.readlink(f"/proc/self/fd/{fd}"))
+        except OSError:
+            pass  # the listing's own descriptor, gone
+    return path in opened
 
 
 def test_a_worker_never_holds_its_parents_run_directory(tmp_path):
@@ -94,6 +97,7 @@ def test_a_worker_never_holds_its_parents_run_directory(tmp_path):
     # directory busy after its parent died
     from cvfl.server.outputs import RunOutputs
 
-    with RunOutputs(tmp_path / "run") as outputs, WorkerPool([None], None, workers=1) as pool:
-        assert outputs._lock is not None
-        assert pool.run(_holds, [], [(0, (outputs._lock,))]) == {0: False}
+    lock = str(tmp_path / "run" / ".lock")
+    with RunOutputs(tmp_path / "run"), WorkerPool([None], None, workers=1) as pool:
+        assert _holds(None, None, [], lock)  # the run holds it
+        assert pool.run(_holds, [], [(0, (lock,))]) == {0: False}
