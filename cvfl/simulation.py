@@ -101,22 +101,24 @@ class LocalFleet:
         return settle(plan, uploads)
 
 
-def local_fleet(config: Config, setup: RunSetup, workers: int = 1) -> LocalFleet:
+def local_fleet(config: Config, setup: RunSetup, workers: int = 1, close_in_child: tuple[int, ...] = ()) -> LocalFleet:
     """Return the in-process fleet of ``setup``'s population; its vehicles' work on ``workers`` forked processes
-    when more than one (close its ``pool``)."""
+    when more than one (close its ``pool``), which close the descriptors ``close_in_child`` (the run's lock)."""
     agents = [
         VehicleAgent(v, setup.task, config.training, config.run.seed, attack_of(config, v.vehicle_id))
         for v in setup.population.vehicles
     ]
     workers = min(workers, len(agents))
-    pool = WorkerPool(agents, setup.model, workers, config.training.threads) if workers > 1 else None
+    pool = WorkerPool(agents, setup.model, workers, config.training.threads, close_in_child) if workers > 1 else None
     return LocalFleet(agents, setup.model, setup.algorithm, pool)
 
 
-def build_simulation(config: Config, workers: int = 1) -> tuple[RoundEngine, LocalFleet]:
+def build_simulation(
+    config: Config, workers: int = 1, close_in_child: tuple[int, ...] = ()
+) -> tuple[RoundEngine, LocalFleet]:
     """Return the engine and in-process fleet for ``config`` (everything seeded)."""
     setup = prepare_run(config)
-    fleet = local_fleet(config, setup, workers)
+    fleet = local_fleet(config, setup, workers, close_in_child)
     return build_engine(config, setup, fleet), fleet
 
 
@@ -148,7 +150,8 @@ def _run(
     workers: int,
     plot: Plot | None,
 ) -> tuple[list[dict], dict]:
-    engine, fleet = build_simulation(config, workers)
+    lock = outputs.lock_descriptor if outputs is not None else None
+    engine, fleet = build_simulation(config, workers, () if lock is None else (lock,))
     try:
         return run_engine(engine, config, outputs, on_round, plot=plot)
     finally:

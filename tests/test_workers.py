@@ -98,6 +98,10 @@ def test_a_worker_never_holds_its_parents_run_directory(tmp_path):
     from cvfl.server.outputs import RunOutputs
 
     lock = str(tmp_path / "run" / ".lock")
-    with RunOutputs(tmp_path / "run"), WorkerPool([None], None, workers=1) as pool:
-        assert _holds(None, None, [], lock)  # the run holds it
-        assert pool.run(_holds, [], [(0, (lock,))]) == {0: False}
+    with RunOutputs(tmp_path / "run") as outputs:
+        assert outputs.lock_descriptor is not None and _holds(None, None, [], lock)  # the run holds it
+        with WorkerPool([None], None, workers=1) as pool:  # as a pool that is not told
+            assert pool.run(_holds, [], [(0, (lock,))]) == {0: True}
+        with WorkerPool([None], None, workers=1, close_in_child=(outputs.lock_descriptor,)) as pool:
+            assert pool.run(_holds, [], [(0, (lock,))]) == {0: False}
+        assert _holds(None, None, [], lock)  # and the run still holds it

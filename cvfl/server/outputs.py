@@ -34,22 +34,6 @@ OUTPUTS = ("metrics.jsonl", "summary.json", CHECKPOINT)  # what marks a director
 ROUNDS = "rounds.jsonl"  # what happened to every vehicle each round (cvfl.rounds.record)
 LOCK = ".lock"
 _LOCK_RETRY_S = 0.2  # another process's probe (cvfl status, check_outputs) holds a shared lock for microseconds
-_HELD: set[int] = set()  # descriptors of the locks this process holds
-
-
-def _drop_locks_in_child() -> None:
-    """In a forked child (`cvfl simulate --workers`): close its copies of the parent's lock descriptors. A flock
-    lasts while any descriptor of it is open, so a child that kept one would hold the run's directory after its
-    parent died."""
-    for fd in _HELD:
-        try:
-            os.close(fd)
-        except OSError:
-            pass
-    _HELD.clear()
-
-
-os.register_at_fork(after_in_child=_drop_locks_in_child)
 
 
 def check_outputs(
@@ -160,7 +144,6 @@ def take_directory(directory: str | Path, lock_fd: int | None = None) -> int:
     pid = f"{os.getpid()}\n".encode()
     os.pwrite(fd, pid, 0)  # the pid first, then the cut: a reader never finds the file empty
     os.ftruncate(fd, len(pid))
-    _HELD.add(fd)
     return fd
 
 
@@ -196,6 +179,12 @@ class RunOutputs:
         self._rounds: TextIO | None = None
         self.checkpoint: Checkpoint | None = None  # what a resumed run continues from
         self.previous_metrics: list[dict] = []  # the resumed run's rounds so far
+
+    @property
+    def lock_descriptor(self) -> int | None:
+        """The descriptor of the directory's lock while open: a forked helper process must close its copy (a flock
+        lasts while any descriptor of it is open)."""
+        return self._lock
 
     def open(self) -> RunOutputs:
         """Take the directory: create it, check it is writable, lock it, and apply the mode; return self."""
@@ -316,7 +305,6 @@ class RunOutputs:
                 file.close()
         self._metrics = self._rounds = None
         if self._lock is not None:
-            _HELD.discard(self._lock)
             os.close(self._lock)  # the last descriptor of the lock closed releases the flock
             self._lock = None
 

@@ -42,7 +42,9 @@ class WorkerError(RuntimeError):
 class WorkerPool:
     """``workers`` forked processes that run jobs on the agents they inherited (see the module docstring)."""
 
-    def __init__(self, agents: Sequence[Any], model: Any, workers: int, threads: int = 1) -> None:
+    def __init__(
+        self, agents: Sequence[Any], model: Any, workers: int, threads: int = 1, close_in_child: Sequence[int] = ()
+    ) -> None:
         if workers < 1:
             raise ValueError(f"workers must be ≥ 1, got {workers}")
         self._connections: list[Connection] = []
@@ -53,7 +55,9 @@ class WorkerPool:
             # the earlier workers' parent ends go with the fork: the new worker closes them, so each worker sees
             # the end of its pipe when the parent dies
             others = list(self._connections)
-            process = context.Process(target=_serve, args=(theirs, agents, model, threads, others), daemon=True)
+            process = context.Process(
+                target=_serve, args=(theirs, agents, model, threads, others, tuple(close_in_child)), daemon=True
+            )
             process.start()
             theirs.close()
             self._connections.append(ours)
@@ -134,15 +138,23 @@ def _die_with_parent() -> None:
 
 
 def _serve(
-    connection: Connection, agents: Sequence[Any], model: Any, threads: int, others: Sequence[Connection] = ()
+    connection: Connection,
+    agents: Sequence[Any],
+    model: Any,
+    threads: int,
+    others: Sequence[Connection] = (),
+    close_in_child: Sequence[int] = (),
 ) -> None:
     """A worker's loop: keep the round's versions, run each job on its vehicle's agent, send back the result."""
+    import os
     import signal
 
     import torch
 
     for other in others:
         other.close()
+    for fd in close_in_child:  # the parent's run lock: a worker that kept it would hold the run after its parent
+        os.close(fd)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it closes the pool
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not the parent's handler: a terminated worker just ends
     _die_with_parent()
