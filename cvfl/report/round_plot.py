@@ -87,8 +87,7 @@ def round_figure(directory: str | Path, round_number: int) -> Figure:
     config = load_config(directory / "config.toml")
     record = round_records(directory).get(round_number)
     if record is not None and not uses_sumo(config):  # a SUMO scene draws the round's background traffic too
-        params = world_params(config)
-        scene = _emulated_scene(config, params.freeway, params.parking_lot)
+        scene = run_scene(config)
         x_m, y_m = (
             np.array([np.nan if v is None else v for v in record[axis]], dtype=float) for axis in ("x_m", "y_m")
         )
