@@ -316,3 +316,27 @@ def test_the_round_figure_shows_the_five_steps_as_messages_of_the_protocol():
     assert messages == {"EVALUATE", "TRAIN", "Feedback", "Submit", "Upload"}, messages
     for name in messages:  # an instruction kind, a message or an RPC of the protocol
         assert re.search(rf"\b{name} = \d|message {name}\b|rpc {name}\(", proto), f"{name} is not in cvfl.proto"
+
+
+def index_problems(text: str) -> list[str]:
+    """Return what is wrong with the index of a decisions page: a decision without its row, a row without its
+    decision or anchor, rows out of order."""
+    numbered = [int(n) for n in re.findall(r"^(\d+)\. ", text, re.M)]
+    rows = [int(n) for n in re.findall(r"^\| \[(\d+)\]\(#d\1\) \|", text, re.M)]
+    anchors = {int(n) for n in re.findall(r'<a id="d(\d+)"></a>', text)}
+    found = [f"decision {n} has no row in the index" for n in sorted(set(numbered) - set(rows))]
+    found += [f"the index's row {n} names no decision" for n in sorted(set(rows) - set(numbered))]
+    found += [f"decision {n} has no anchor d{n}" for n in sorted(set(numbered) - anchors)]
+    return found + (["the index is not in the decisions' order"] if rows != sorted(rows) else [])
+
+
+def test_every_decision_has_its_row_in_the_index_and_every_row_its_decision():
+    text = (ROOT / "docs" / "decisions.md").read_text()
+    assert len(re.findall(r"^\| \[\d+\]", text, re.M)) > 200
+    assert not index_problems(text), "\n".join(index_problems(text))
+    planted = '| [1](#d1) | One | current |\n| [3](#d3) | Three | current |\n\n<a id="d1"></a>\n\n1. **One.**\n\n2. **Two.**\n'
+    assert index_problems(planted) == [
+        "decision 2 has no row in the index",
+        "the index's row 3 names no decision",
+        "decision 2 has no anchor d2",
+    ]

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -134,6 +135,27 @@ def test_simulate_writes_every_round_to_tensorboard_and_mlflow(tmp_path):
     assert result.returncode == 0, result.stderr
     assert len(rows(run_dir)) == 3
     assert_tracked(run_dir, tensorboard, store)
+
+
+@pytest.mark.slow
+def test_a_tracked_run_sends_mlflow_no_usage_telemetry_and_leaves_no_installation_id(tmp_path):
+    # MLflow 3 phones its makers from a thread and keeps an id in ~/.config/mlflow unless told not to; it also stays
+    # quiet under CI or pytest, so the run gets an environment of a user's shell, without those markers
+    home, store = tmp_path / "home", tmp_path / "mlruns"
+    home.mkdir()
+    env = {"PATH": os.environ["PATH"], "HOME": str(home), "PYTHONPATH": BLOBS_ENV["PYTHONPATH"], "LANG": "C.UTF-8"}
+    result = run_cli(
+        "simulate",
+        *SMALL,
+        *blobs_args(f"tracking.mlflow={store}"),
+        "--out",
+        str(tmp_path / "run"),
+        env=env,
+        cwd=tmp_path,
+    )
+    assert result.returncode == 0, result.stderr
+    assert mlflow_runs(store)[1], "the run was not tracked"
+    assert not (home / ".config" / "mlflow").exists(), "MLflow's telemetry was on: it wrote its installation id"
 
 
 @pytest.mark.slow

@@ -101,6 +101,9 @@ def _mlflow_client(uri: str):
         # MLflow 3 keeps the file store in maintenance and refuses it by default; it is the offline store the
         # extra (mlflow-skinny, no database backend) can write (docs/tracking.md)
         os.environ.setdefault("MLFLOW_ALLOW_FILE_STORE", "true")
+    # MLflow 3 sends usage telemetry to its makers' servers from a thread of its own and keeps an installation id
+    # in ~/.config/mlflow: a run of cvfl talks only to the stores it names (docs/decisions.md #232)
+    os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
     os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "2")  # a store that is down is dropped within seconds
     os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
     from mlflow.tracking import MlflowClient
