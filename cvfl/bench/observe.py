@@ -28,7 +28,7 @@ from cvfl.launch import program_command
 from cvfl.server.engine import metric_differences
 
 POLL_S = 0.001  # how often metrics.jsonl's size is looked at
-SCRAPE_EVERY_S = 1.0  # a Prometheus scraping every second (its default is 15 s)
+SCRAPE_EVERY_S = 15.0  # Prometheus' default scrape interval
 
 
 def _free_port() -> int:
@@ -40,9 +40,12 @@ def _free_port() -> int:
 class _Watchers:
     """One event-stream client of the live view and one scraper of the metrics endpoint, on threads."""
 
-    def __init__(self, dashboard: str | None, metrics: str | None) -> None:
+    def __init__(self, dashboard: str | None, metrics: str | None, scrape_every_s: float = SCRAPE_EVERY_S) -> None:
         self.stop = threading.Event()
         self.events = self.scrapes = 0
+        self.scrape_every_s = scrape_every_s
+        self.cpu_s = 0.0  # the clients' own CPU time (each thread's), not the run's
+        self._cpu_lock = threading.Lock()
         self.threads = []
         if dashboard is not None:
             self.threads.append(threading.Thread(target=self._follow, args=(dashboard,), daemon=True))
@@ -52,6 +55,16 @@ class _Watchers:
             thread.start()
 
     def _follow(self, url: str) -> None:
+        try:
+            self._following(url)
+        finally:
+            self._count_cpu()
+
+    def _count_cpu(self) -> None:
+        with self._cpu_lock:
+            self.cpu_s += time.thread_time()
+
+    def _following(self, url: str) -> None:
         while not self.stop.is_set():
             try:
                 with urllib.request.urlopen(url, timeout=2) as stream:  # noqa: S310 — our own loopback view
@@ -63,12 +76,20 @@ class _Watchers:
                 time.sleep(0.05)  # the view is not up yet, or went with its run
 
     def _scrape(self, url: str) -> None:
-        while not self.stop.wait(SCRAPE_EVERY_S):
-            try:
-                with urllib.request.urlopen(url, timeout=2) as page:  # noqa: S310
-                    self.scrapes += bool(page.read())
-            except OSError:
-                pass
+        # the first scrape as soon as the endpoint answers, then one every interval: even a short run is scraped
+        try:
+            while not self.stop.is_set():
+                try:
+                    with urllib.request.urlopen(url, timeout=2) as page:  # noqa: S310
+                        self.scrapes += bool(page.read())
+                except OSError:
+                    if self.stop.wait(0.05):  # the server is not listening yet
+                        return
+                    continue
+                if self.stop.wait(self.scrape_every_s):
+                    return
+        finally:
+            self._count_cpu()
 
     def close(self) -> None:
         self.stop.set()
@@ -123,10 +144,13 @@ def run_observe_bench(
     transport: str = "launch",
     observers: tuple[str, ...] | None = None,
     timeout_s: float = 900.0,
+    scrape_every_s: float = SCRAPE_EVERY_S,
 ) -> dict:
     """Return the per-round cost of watching ``config``'s run over ``transport`` (``launch`` or ``simulate``) with
     ``observers`` (of :data:`OBSERVERS`; metrics only with launch; default: all that the transport has): ``pairs``
-    plain and ``pairs`` watched runs, alternated A B B A."""
+    plain and ``pairs`` watched runs, alternated A B B A; the metrics endpoint scraped every ``scrape_every_s``."""
+    if not scrape_every_s > 0:
+        raise ValueError(f"the scrape interval must be > 0 s, got {scrape_every_s:g}")
     if transport not in ("launch", "simulate"):
         raise ValueError(f"transport must be launch or simulate, got {transport!r}")
     if observers is None:
@@ -140,7 +164,7 @@ def run_observe_bench(
     order = [watched for i in range(pairs) for watched in ((False, True) if i % 2 == 0 else (True, False))]
     rounds: dict[bool, list[np.ndarray]] = {False: [], True: []}
     walls: dict[bool, list[float]] = {False: [], True: []}
-    seen = {"events": 0, "scrapes": 0}
+    seen = {"events": 0, "scrapes": 0, "client_cpu_s": 0.0}
     reference: list[dict] | None = None
     same = True
     with tempfile.TemporaryDirectory(prefix="cvfl-observe-") as tmp:
@@ -163,6 +187,7 @@ def run_observe_bench(
                 watchers = _Watchers(
                     f"http://127.0.0.1:{view}/api/events" if "view" in observers else None,
                     f"http://127.0.0.1:{metrics}/metrics" if "metrics" in observers else None,
+                    scrape_every_s,
                 )
             try:
                 landed, wall = _timed_run(command, out, timeout_s)
@@ -171,6 +196,7 @@ def run_observe_bench(
                     watchers.close()
                     seen["events"] += watchers.events
                     seen["scrapes"] += watchers.scrapes
+                    seen["client_cpu_s"] += watchers.cpu_s
             rounds[watched].append(np.diff(landed)[1:])  # round 2 on: round 1 is warm-up
             walls[watched].append(wall)
             history = _metrics(out)
@@ -193,5 +219,8 @@ def run_observe_bench(
         "watched_run_wall_s": float(np.mean(walls[True])),
         "events_streamed": seen["events"],
         "metrics_scrapes": seen["scrapes"],
+        "scrape_every_s": scrape_every_s,
+        # what the bench's own clients (the event stream's reader, the scraper) used, a watched run's mean
+        "client_cpu_s_per_run": seen["client_cpu_s"] / pairs,
         "same_non_timing_metrics": same,
     }

@@ -182,6 +182,7 @@ def bench_observe(
     observers: str = typer.Option(
         "", help="Comma-separated, of view, metrics, tracking (default: all that the transport has)."
     ),
+    scrape_every: float = typer.Option(15.0, help="Seconds between scrapes of --metrics-listen (Prometheus' default)."),
     seed: int = typer.Option(0),
     set_: opt.Set = None,
 ) -> None:
@@ -191,7 +192,7 @@ def bench_observe(
     cfg = load_config(None, set_ or [], vehicles=vehicles, rounds=rounds, seed=seed)
     chosen = tuple(o.strip() for o in observers.split(",") if o.strip()) or None
     try:
-        result = run_observe_bench(cfg, pairs, transport, chosen)
+        result = run_observe_bench(cfg, pairs, transport, chosen, scrape_every_s=scrape_every)
     except ValueError as error:
         raise CvflError(str(error)) from None
     print_key_values(f"watched vs plain {transport} runs: {vehicles} vehicles, {rounds} rounds", result)
