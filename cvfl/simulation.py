@@ -33,7 +33,7 @@ from cvfl.vehicle.pool import WorkerPool
 
 def _evaluated(agent: VehicleAgent, model: torch.nn.Module, versions: Sequence[np.ndarray]) -> tuple:
     """Step 1's work of one vehicle: (its accuracy, its loss) of every version on its local data."""
-    return agent.evaluate(model, versions), agent.losses(model, versions)
+    return agent.scores(model, versions)
 
 
 def _trained(
@@ -59,14 +59,17 @@ class LocalFleet:
         self.algorithm = algorithm  # its head tier is what a cluster-head runs
         self.pool = pool
 
-    def _run(self, job, versions: Sequence[np.ndarray], tasks: list[tuple[int, tuple]]) -> dict:
-        """Return {vehicle id: job's result} in this process or on the pool's workers."""
+    def _run(self, job, versions: Sequence[np.ndarray], tasks: list[tuple[int, tuple]], size: Callable) -> dict:
+        """Return {vehicle id: job's result} in this process or on the pool's workers, which are handed the
+        largest jobs first (``size(agent)``: the samples it works on), so that none is left alone with one at the
+        end; the results do not depend on the order."""
         if self.pool is None:
             return {v: job(self.agents[v], self.model, versions, *arguments) for v, arguments in tasks}
-        return self.pool.run(job, versions, tasks)
+        return self.pool.run(job, versions, sorted(tasks, key=lambda task: -size(self.agents[task[0]])))
 
     def feedback(self, round_index: int, versions: Sequence[np.ndarray]) -> list[Feedback]:
-        scores = self._run(_evaluated, versions, [(a.vehicle_id, ()) for a in self.agents])
+        tasks = [(a.vehicle_id, ()) for a in self.agents]
+        scores = self._run(_evaluated, versions, tasks, lambda agent: len(agent.data.eval_indices))
         return [
             Feedback(
                 vehicle_id=a.vehicle_id,
@@ -81,7 +84,7 @@ class LocalFleet:
 
     def execute(self, plan: RoundPlan, versions: Sequence[np.ndarray]) -> RoundOutcome:
         tasks = [(p.vehicle_id, (p.model_version, plan.round_index)) for p in plan.vehicles]
-        trained = self._run(_trained, versions, tasks)
+        trained = self._run(_trained, versions, tasks, lambda agent: agent.data.num_samples)
         by_id = plan.by_id()
         uploads = {}
         for p in plan.vehicles:

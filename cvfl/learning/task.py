@@ -87,8 +87,8 @@ def sgd_train(
     proximal = proximal_mu > 0
     if proximal and global_params is None:
         raise ValueError(f"proximal_mu = {proximal_mu} needs the global parameters it pulls towards")
-    optimizer = torch.optim.SGD(model.parameters(), lr=lr, momentum=momentum)
-    loss_fn = nn.CrossEntropyLoss()
+    params = [p for p in model.parameters() if p.requires_grad]
+    step = _SGDStep(params, lr, momentum)
     model.train()
     total, batches = 0.0, 0
     n = labels.shape[0]
@@ -96,14 +96,42 @@ def sgd_train(
         order = torch.randperm(n, generator=generator)
         for start in range(0, n, batch_size):
             batch = order[start : start + batch_size]
-            optimizer.zero_grad(set_to_none=True)
-            loss = loss_fn(model(features[batch]), labels[batch])
+            loss = nn.functional.cross_entropy(model(features[batch]), labels[batch])
             objective = loss + proximal_term(model, global_params, proximal_mu) if proximal else loss
-            objective.backward()
-            optimizer.step()
+            step(torch.autograd.grad(objective, params, allow_unused=True))
             total += loss.item()
             batches += 1
     return total / max(batches, 1)
+
+
+class _SGDStep:
+    """One step of ``torch.optim.SGD(params, lr, momentum)`` (no dampening, weight decay or Nesterov), the same
+    kernels in the same order, so bit for bit its parameters: for each parameter with a gradient g, b = g at its first
+    step and b ← µ·b + g after (with momentum µ > 0), then θ ← θ − lr·b (θ ← θ − lr·g without momentum).
+
+    torch's optimizer costs about as much Python per step as a small model's forward and backward pass together (its
+    step hooks, ``zero_grad``, the parameter groups), and building the first one imports torch's compiler (seconds);
+    the gradients come from ``torch.autograd.grad`` instead of ``.grad``, which no longer needs zeroing.
+    """
+
+    def __init__(self, params: Sequence[torch.Tensor], lr: float, momentum: float) -> None:
+        self._params = [p.detach() for p in params]  # the parameters' own memory, updated outside autograd
+        self._lr = lr
+        self._momentum = momentum
+        self._buffers: list[torch.Tensor | None] = [None] * len(self._params)
+
+    def __call__(self, grads: Sequence[torch.Tensor | None]) -> None:
+        for i, (param, grad) in enumerate(zip(self._params, grads)):
+            if grad is None:  # a parameter the loss does not reach: torch.optim skips it too
+                continue
+            if self._momentum != 0:
+                buffer = self._buffers[i]
+                if buffer is None:
+                    buffer = self._buffers[i] = grad.detach().clone()
+                else:
+                    buffer.mul_(self._momentum).add_(grad, alpha=1)
+                grad = buffer
+            param.add_(grad, alpha=-self._lr)
 
 
 def proximal_term(model: nn.Module, global_params: Sequence[torch.Tensor] | None, mu: float) -> torch.Tensor:
@@ -171,6 +199,29 @@ def mean_cross_entropy(model: nn.Module, features: torch.Tensor, labels: torch.T
         return 0.0
     model.eval()
     return float(nn.functional.cross_entropy(model(features), labels))
+
+
+def evaluate_with_loss(
+    task: Task, model: nn.Module, features: torch.Tensor, labels: torch.Tensor
+) -> tuple[float, float]:
+    """Return (``task.evaluate``, ``task.loss``) of ``model`` on (features, labels); with the built-in
+    :func:`accuracy` and :func:`mean_cross_entropy` both come from one forward pass (the same logits, so the same two
+    numbers as the two calls)."""
+    evaluate, loss = task.evaluate, getattr(task, "loss", None)
+    if loss is None:
+        raise ValueError(f"task {task.name!r} has no loss()")
+    if evaluate is accuracy and loss is mean_cross_entropy:
+        return _accuracy_and_cross_entropy(model, features, labels)
+    return evaluate(model, features, labels), loss(model, features, labels)
+
+
+@torch.no_grad()
+def _accuracy_and_cross_entropy(model: nn.Module, features: torch.Tensor, labels: torch.Tensor) -> tuple[float, float]:
+    if labels.shape[0] == 0:
+        return 0.0, 0.0
+    model.eval()
+    logits = model(features)
+    return float((logits.argmax(dim=1) == labels).float().mean()), float(nn.functional.cross_entropy(logits, labels))
 
 
 class ImageTask:

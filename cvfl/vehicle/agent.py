@@ -21,7 +21,7 @@ from cvfl.learning.attacks import Attack
 from cvfl.learning.diversity import gini_simpson
 from cvfl.learning.models import get_flat, set_flat
 from cvfl.learning.population import VehicleData
-from cvfl.learning.task import Task, train_locally
+from cvfl.learning.task import Task, evaluate_with_loss, train_locally
 
 
 class VehicleAgent:
@@ -101,3 +101,13 @@ class VehicleAgent:
             set_flat(model, params)
             values[i] = loss(model, self._eval_x, self._eval_y)
         return values
+
+    def scores(self, model: nn.Module, versions: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """Return (:meth:`evaluate`, :meth:`losses`) of every version, each version loaded once (Step 1's work)."""
+        if getattr(self.task, "loss", None) is None:
+            return self.evaluate(model, versions), np.zeros(0)
+        accuracies, losses = np.empty(len(versions)), np.empty(len(versions))
+        for i, params in enumerate(versions):
+            set_flat(model, params)
+            accuracies[i], losses[i] = evaluate_with_loss(self.task, model, self._eval_x, self._eval_y)
+        return accuracies, losses
