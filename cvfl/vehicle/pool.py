@@ -3,8 +3,8 @@
 A :class:`WorkerPool` forks ``workers`` processes from a process that holds the
 vehicles' agents and a workspace model; each worker inherits them (the data
 sets are shared read-only, copy-on-write) and runs one torch thread. A call
-hands out one vehicle at a time to whichever worker is free and returns the
-results by vehicle id, so what the caller does with them — the aggregation's
+hands out vehicles in the order given, keeping the next one queued on each
+worker as it works, and returns the results by vehicle id, so what the caller does with them — the aggregation's
 order — is fixed by the plan, never by which worker finished first.
 
 A vehicle's work is a pure function of its agent, the parameters sent and the
@@ -18,6 +18,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 import traceback
+from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from multiprocessing.connection import Connection, wait
 from typing import Any
@@ -25,6 +26,8 @@ from typing import Any
 import numpy as np
 
 __all__ = ["WorkerPool", "default_workers"]
+
+QUEUED = 2  # jobs a worker holds at once: the one it runs and the next
 
 # what a worker runs for one job: (agent, model, versions, *arguments) -> result
 Job = Callable[..., Any]
@@ -69,29 +72,32 @@ class WorkerPool:
 
     def run(self, job: Job, versions: Sequence[np.ndarray], tasks: Iterable[tuple[int, tuple]]) -> dict[int, Any]:
         """Return {vehicle id: ``job(agent, model, versions, *arguments)``} for every (vehicle id, arguments) of
-        ``tasks``, run on the workers; the versions are sent to each worker once."""
+        ``tasks``, run on the workers in the order given; the versions are sent to each worker once.
+
+        Each worker holds up to ``QUEUED`` jobs: it starts its next one as it sends a result, without waiting for
+        this process to be scheduled and to hand it one (on a loaded machine, that wait is longer than a job)."""
         pending = list(tasks)[::-1]
         for connection in self._connections:
             connection.send(("versions", list(versions)))
-        busy: dict[Any, int] = {}  # a worker's connection -> the vehicle it works on
+        queued: dict[Any, deque[int]] = {c: deque() for c in self._connections}  # a worker's jobs, in order
         results: dict[int, Any] = {}
-        for connection in self._connections:
-            if pending:
-                self._send(connection, job, pending.pop(), busy)
-        while busy:
-            for ready in wait(list(busy)):
-                connection = next(c for c in self._connections if c is ready)
-                vehicle_id = busy.pop(connection)
-                results[vehicle_id] = self._receive(connection)
+        for _ in range(QUEUED):
+            for connection in self._connections:
                 if pending:
-                    self._send(connection, job, pending.pop(), busy)
+                    self._send(connection, job, pending.pop(), queued)
+        while any(queued.values()):
+            for ready in wait([c for c, jobs in queued.items() if jobs]):
+                connection = next(c for c in self._connections if c is ready)
+                results[queued[connection].popleft()] = self._receive(connection)
+                if pending:
+                    self._send(connection, job, pending.pop(), queued)
         return results
 
     @staticmethod
-    def _send(connection: Connection, job: Job, task: tuple[int, tuple], busy: dict[Any, int]) -> None:
+    def _send(connection: Connection, job: Job, task: tuple[int, tuple], queued: dict[Any, deque[int]]) -> None:
         vehicle_id, arguments = task
         connection.send(("job", job, vehicle_id, arguments))
-        busy[connection] = vehicle_id
+        queued[connection].append(vehicle_id)
 
     def _receive(self, connection: Connection) -> Any:
         try:
