@@ -122,6 +122,38 @@ def _launch(
                 pass_fds=(lock_fd,),
             )
             children.append(server)
+            # the vehicles start with the server, not once it listens: their start-up (the torch import) overlaps
+            # its own; each reads the address from its standard input (--server -) once it has loaded
+            vehicles = []
+            for first, last, step in vehicle_groups(config.run.vehicles, per_process):
+                span = f"{first}-{last}" + (f"/{step}" if step > 1 else "")
+                ids, log_name = (
+                    (["--vehicle-id", str(first)], f"vehicle-{first}.log")
+                    if per_process == 1
+                    else (["--vehicle-ids", span], f"vehicles-{span.replace('/', '-step-')}.log")
+                )
+                vehicles.append(
+                    subprocess.Popen(
+                        [
+                            *program_command("cvfl.cli.vehicle"),
+                            "--server",
+                            "-",
+                            *ids,
+                            "--v2v-listen",
+                            "127.0.0.1:0",
+                            "--log-level",
+                            "INFO",
+                            *server_tls,
+                            *allowed,
+                            *(extra_vehicle_args or []),
+                        ],
+                        stdin=subprocess.PIPE,
+                        stdout=subprocess.DEVNULL,
+                        stderr=log_file(log_name),
+                        text=True,
+                    )
+                )
+                children.append(vehicles[-1])
             events = cast(IO[str], server.stdout)  # stdout=PIPE, text=True: its lines, as str
             address = None
             for line in events:
@@ -137,32 +169,8 @@ def _launch(
                     server.returncode,
                     f"cvfl-server exited before listening ({reason[0]}); see {logs / 'server.log'}",
                 )
-            for first, last, step in vehicle_groups(config.run.vehicles, per_process):
-                span = f"{first}-{last}" + (f"/{step}" if step > 1 else "")
-                ids, log_name = (
-                    (["--vehicle-id", str(first)], f"vehicle-{first}.log")
-                    if per_process == 1
-                    else (["--vehicle-ids", span], f"vehicles-{span.replace('/', '-step-')}.log")
-                )
-                children.append(
-                    subprocess.Popen(
-                        [
-                            *program_command("cvfl.cli.vehicle"),
-                            "--server",
-                            address,
-                            *ids,
-                            "--v2v-listen",
-                            "127.0.0.1:0",
-                            "--log-level",
-                            "INFO",
-                            *server_tls,
-                            *allowed,
-                            *(extra_vehicle_args or []),
-                        ],
-                        stdout=subprocess.DEVNULL,
-                        stderr=log_file(log_name),
-                    )
-                )
+            for vehicle in vehicles:
+                tell_address(vehicle, address)
             summary = None
             for line in events:
                 event = json.loads(line)
@@ -226,6 +234,16 @@ def run_pki(directory: Path, vehicles: int, reuse: bool, server_names: tuple[str
     shutil.rmtree(directory, ignore_errors=True)
     fresh.rename(directory)
     return directory
+
+
+def tell_address(vehicle: subprocess.Popen, address: str) -> None:
+    """Write the server's address to a vehicle started with ``--server -``, and close its standard input."""
+    stdin = cast(IO[str], vehicle.stdin)  # stdin=PIPE, text=True
+    try:
+        stdin.write(address + "\n")
+        stdin.close()
+    except (BrokenPipeError, OSError):
+        pass  # it has ended already: its log says why, and the server waits for it no more than for any vehicle
 
 
 def stop_all(children: list[subprocess.Popen]) -> None:

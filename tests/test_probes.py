@@ -258,3 +258,16 @@ def test_a_bad_ops_option_is_one_line(module, args, message, tmp_path):
     extra = ["--out", str(tmp_path / "out"), "--vehicles", "2", "--rounds", "1"] if module == "cvfl.cli.server" else []
     result = run_cli(*server, *extra, *args, module=module)
     assert message in one_line_error(result, ExitCode.USAGE)
+
+
+@pytest.mark.slow  # runs the program
+@pytest.mark.parametrize(
+    ("stdin", "message"),
+    [
+        ("", "--server -: standard input ended before it gave the server's HOST:PORT"),
+        ("somewhere\n", "--server -: standard input's first line must be the server's HOST:PORT, got 'somewhere'"),
+    ],
+)
+def test_a_vehicle_told_its_server_on_stdin_refuses_a_missing_or_bad_address_in_one_line(stdin, message):
+    result = run_cli("--server", "-", "--vehicle-id", "0", "--insecure", module="cvfl.cli.vehicle", input=stdin)
+    assert one_line_error(result, ExitCode.USAGE) == f"cvfl-vehicle: error: {message}"

@@ -28,7 +28,11 @@ app = typer.Typer(
 
 @app.command()
 def run(
-    server: str = typer.Option(..., help="HOST:PORT of the cvfl-server."),
+    server: str = typer.Option(
+        ...,
+        help="HOST:PORT of the cvfl-server; '-': read it from standard input (one line) once this process has loaded "
+        "what it runs on (how cvfl launch starts its vehicles while its server starts).",
+    ),
     vehicle_id: str | None = typer.Option(
         None,
         help="This vehicle's id, 0 … K−1, or 'auto': with TLS the id in its certificate (among several in "
@@ -81,9 +85,8 @@ def run(
         from cvfl.vehicle.round_log import log as round_log
 
         round_log.setLevel(logging.INFO)
-    host, _, port = server.rpartition(":")
-    if not host or not port.isdigit():
-        raise CvflError(f"--server needs HOST:PORT, got {server!r}")
+    if server != "-":
+        check_address(server, "--server needs HOST:PORT")
     if attack is not None and attack not in ATTACKS:
         raise CvflError(f"--attack {attack!r} is not one of: {', '.join(ATTACKS)}")
     if attack_scale is not None and (attack is None or attack_scale < 0):
@@ -97,6 +100,8 @@ def run(
         listen_address(metrics_listen)  # a bad address is refused before anything loads
     if health_listen is not None and vehicle_ids is not None:
         raise CvflError("--health-listen answers for one vehicle: not with --vehicle-ids (probe each V2V port)")
+    if server == "-":
+        server = address_from_stdin()
     common = dict(
         server=server,
         v2v_listen=v2v_listen,
@@ -112,6 +117,26 @@ def run(
             _run_host(vehicle_ids, tls_options, common)
         elif vehicle_id is not None:  # one of the two, checked above
             _run_one(vehicle_id, tls_options, common)
+
+
+def check_address(server: str, problem: str) -> None:
+    """Raise CvflError(``problem``, got SERVER) unless ``server`` is HOST:PORT."""
+    host, _, port = server.rpartition(":")
+    if not host or not port.isdigit():
+        raise CvflError(f"{problem}, got {server!r}")
+
+
+def address_from_stdin() -> str:
+    """Return the server's HOST:PORT from standard input's first line (``--server -``), read once the modules a
+    vehicle runs on are loaded: the seconds of the torch import pass while the server starts."""
+    import cvfl.vehicle.client  # noqa: F401 — what every vehicle loads (torch, gRPC's asyncio side), loaded now
+    import cvfl.vehicle.host  # noqa: F401
+
+    line = sys.stdin.readline()
+    if not line:
+        raise CvflError("--server -: standard input ended before it gave the server's HOST:PORT")
+    check_address(line.strip(), "--server -: standard input's first line must be the server's HOST:PORT")
+    return line.strip()
 
 
 @contextmanager

@@ -45,7 +45,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.spatial.distance import pdist, squareform
 
 from cvfl.core.choices import AGGREGATION_RULES
 from cvfl.core.config import Config
@@ -213,6 +212,9 @@ def _krum(updates: Sequence[Update], deltas: np.ndarray, tolerated: int, keep: f
     n = len(updates)
     neighbours = max(1, n - tolerated - 2)
     kept = max(1, n - tolerated)
+    # imported here: scipy.spatial takes about half a second to load, in every process that aggregates at all
+    from scipy.spatial.distance import pdist, squareform
+
     squared = squareform(pdist(deltas, "sqeuclidean"))
     np.fill_diagonal(squared, np.inf)  # an update is not its own neighbour
     scores = np.sort(squared, axis=1)[:, :neighbours].sum(axis=1)  # Krum score, Blanchard et al. §4

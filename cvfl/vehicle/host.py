@@ -203,8 +203,6 @@ class SharedData:
                 self._task = load_task(config)
                 self._vehicles = make_population(config, self._task).vehicles
                 self._model = self._task.build_model()
-                # torch loads its compiler stack when the first optimizer is built (~1 s): now, not in round 1
-                torch.optim.SGD(self._model.parameters(), lr=0.1)
                 self._key, self._taken = key, set()
             task, model = self._task, self._model
             if task is None or model is None:  # loaded above for the run's key: never None once a key is set

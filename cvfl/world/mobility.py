@@ -24,7 +24,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.stats import truncnorm
 
 __all__ = [
     "FreewayParams",
@@ -293,7 +292,10 @@ def drop_freeway(rng: np.random.Generator, n_vehicles: int, params: FreewayParam
     low_mps, high_mps = bounds_mps[:, 0], bounds_mps[:, 1]
     mean_mps = 0.5 * (low_mps + high_mps)
     std_mps = float(kmh_to_mps(params.speed_std_kmh))
-    # truncated Gaussian speed (paper §V), bounds in standard units
+    # truncated Gaussian speed (paper §V), bounds in standard units; scipy.stats imported here, not with the module
+    # (about a second): a vehicle that loads an algorithm's head tier reads these types and never draws a speed
+    from scipy.stats import truncnorm
+
     speed_mps = truncnorm.rvs(
         (low_mps - mean_mps) / std_mps,
         (high_mps - mean_mps) / std_mps,

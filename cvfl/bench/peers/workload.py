@@ -17,11 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cvfl.bench.peers.algorithm import sampled_clients
 from cvfl.core.config import Config, load_config
-from cvfl.core.seeding import derive_seed
-from cvfl.learning.datasets import locate_dataset
-from cvfl.server.runner import prepare_run
 
 ALGORITHM = str(Path(__file__).with_name("algorithm.py")) + ":make_algorithm"
 TRAINING = {"local_epochs": 1, "batch_size": 10, "lr": 0.01, "momentum": 0.0}
@@ -39,6 +35,12 @@ def peers_config(clients: int, per_round: int, rounds: int, seed: int, overrides
 
 def build_workload(config: Config) -> tuple[dict, dict[str, np.ndarray]]:
     """Return the workload's metadata and arrays, read from cvfl's set-up of ``config``."""
+    # here, not at the top: the launch row's process needs only peers_config, and its start-up is measured
+    from cvfl.bench.peers.algorithm import sampled_clients
+    from cvfl.core.seeding import derive_seed
+    from cvfl.learning.datasets import locate_dataset
+    from cvfl.server.runner import prepare_run
+
     run, t = config.run, config.training
     if run.model != "mlp" or run.task or run.shift:
         raise ValueError("cvfl bench peers runs the built-in Fashion-MNIST MLP task without concept shift")

@@ -9,28 +9,75 @@ names (built in, or a plug-in's factory). The MEC plans and aggregates with it; 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from cvfl.core.choices import ALGORITHMS
 from cvfl.core.config import Config
 from cvfl.core.plugins import build_plugin
 from cvfl.rounds.algorithm import Algorithm
-from cvfl.server.algorithms.cfl import Cfl
-from cvfl.server.algorithms.cvfl import Cvfl
-from cvfl.server.algorithms.feddrift import FedDrift
-from cvfl.server.algorithms.fedprox import Fedprox
-from cvfl.server.algorithms.hierfavg import HierFavg
-from cvfl.server.algorithms.ifca import Ifca
-from cvfl.server.algorithms.sampled import FedAvgSampled
-from cvfl.server.algorithms.vanilla import Vanilla
 
-BUILT_IN: dict[str, type[Cvfl] | type[Vanilla] | type[HierFavg] | type[Cfl] | type[FedDrift]] = {
-    "cvfl": Cvfl,
-    "vanilla": Vanilla,
-    "fedavg-sampled": FedAvgSampled,
-    "hierfavg": HierFavg,
-    "cfl": Cfl,
-    "fedprox": Fedprox,
-    "ifca": Ifca,
-    "feddrift": FedDrift,
+# Each built-in is imported when a run names it, not with this package: each brings its own solvers (CVFL's
+# b-matching, scipy's optimisers; CFL's and FedDrift's clustering), which a run of another algorithm, and a vehicle
+# loading a plug-in's head tier, need not load.
+
+
+def _cvfl() -> type:
+    from cvfl.server.algorithms.cvfl import Cvfl
+
+    return Cvfl
+
+
+def _vanilla() -> type:
+    from cvfl.server.algorithms.vanilla import Vanilla
+
+    return Vanilla
+
+
+def _sampled() -> type:
+    from cvfl.server.algorithms.sampled import FedAvgSampled
+
+    return FedAvgSampled
+
+
+def _hierfavg() -> type:
+    from cvfl.server.algorithms.hierfavg import HierFavg
+
+    return HierFavg
+
+
+def _cfl() -> type:
+    from cvfl.server.algorithms.cfl import Cfl
+
+    return Cfl
+
+
+def _fedprox() -> type:
+    from cvfl.server.algorithms.fedprox import Fedprox
+
+    return Fedprox
+
+
+def _ifca() -> type:
+    from cvfl.server.algorithms.ifca import Ifca
+
+    return Ifca
+
+
+def _feddrift() -> type:
+    from cvfl.server.algorithms.feddrift import FedDrift
+
+    return FedDrift
+
+
+BUILT_IN: dict[str, Callable[[], type]] = {  # name -> its class, imported on the call
+    "cvfl": _cvfl,
+    "vanilla": _vanilla,
+    "fedavg-sampled": _sampled,
+    "hierfavg": _hierfavg,
+    "cfl": _cfl,
+    "fedprox": _fedprox,
+    "ifca": _ifca,
+    "feddrift": _feddrift,
 }
 assert tuple(BUILT_IN) == ALGORITHMS, "core.choices.ALGORITHMS names the built-in algorithms"
 
@@ -39,7 +86,7 @@ def load_algorithm(config: Config) -> Algorithm:
     """Return the algorithm ``run.algorithm`` names: built in, or a plug-in's factory called with ``config``."""
     built_in = BUILT_IN.get(config.run.algorithm)
     if built_in is not None:
-        return built_in(config)
+        return built_in()(config)
     return build_plugin(
         config.run.algorithm,
         "run.algorithm",
