@@ -25,7 +25,7 @@ from cvfl.rounds.messages import Feedback, RoundOutcome, RoundPlan, Upload
 from cvfl.rounds.settlement import member_on_time, settle
 from cvfl.server.engine import RoundEngine
 from cvfl.server.outputs import Mode, RunOutputs
-from cvfl.server.runner import RunSetup, build_engine, prepare_run, run_engine
+from cvfl.server.runner import GroupTestEvaluator, RunSetup, build_engine, prepare_run, run_engine
 from cvfl.server.tracking import Plot
 from cvfl.vehicle.agent import VehicleAgent
 from cvfl.vehicle.pool import WorkerPool
@@ -34,6 +34,16 @@ from cvfl.vehicle.pool import WorkerPool
 def _evaluated(agent: VehicleAgent, model: torch.nn.Module, versions: Sequence[np.ndarray]) -> tuple:
     """Step 1's work of one vehicle: (its accuracy, its loss) of every version on its local data."""
     return agent.scores(model, versions)
+
+
+def _tested(evaluator: GroupTestEvaluator, model: torch.nn.Module, versions: Sequence[np.ndarray]) -> float:
+    """The MEC's test score when there is one version to score (every group's vote is version 0)."""
+    return evaluator.score(versions, (0,) * evaluator.population.num_groups)
+
+
+def _call(target, model: torch.nn.Module, versions: Sequence[np.ndarray], job: Callable, *arguments) -> object:
+    """A pool's job that is itself named in the task: Step 1 hands out vehicles' and the test split's work at once."""
+    return job(target, model, versions, *arguments)
 
 
 def _trained(
@@ -53,11 +63,16 @@ class LocalFleet:
         model: torch.nn.Module,
         algorithm: Algorithm,
         pool: WorkerPool | None = None,
+        evaluator: GroupTestEvaluator | None = None,
     ) -> None:
         self.agents = list(agents)
         self.model = model  # one workspace model, loaded with each vehicle's parameters in turn
         self.algorithm = algorithm  # its head tier is what a cluster-head runs
         self.pool = pool
+        # the MEC's test split, scored on the pool beside Step 1 when its version does not wait on the votes: it is
+        # the pool's object after the agents (TEST), its score kept with the versions it scored
+        self.evaluator = evaluator
+        self._tested: tuple[tuple[np.ndarray, ...], float] | None = None
 
     def _run(self, job, versions: Sequence[np.ndarray], tasks: list[tuple[int, tuple]], size: Callable) -> dict:
         """Return {vehicle id: job's result} in this process or on the pool's workers, which are handed the
@@ -68,8 +83,14 @@ class LocalFleet:
         return self.pool.run(job, versions, sorted(tasks, key=lambda task: -size(self.agents[task[0]])))
 
     def feedback(self, round_index: int, versions: Sequence[np.ndarray]) -> list[Feedback]:
-        tasks = [(a.vehicle_id, ()) for a in self.agents]
-        scores = self._run(_evaluated, versions, tasks, lambda agent: len(agent.data.eval_indices))
+        if self.pool is None or self.evaluator is None or len(versions) != 1:
+            scores = self._run(_evaluated, versions, [(a.vehicle_id, ()) for a in self.agents], _eval_size)
+        else:  # one version: each group's test split scores it whatever the votes, so a worker scores it now
+            test = len(self.agents)
+            vehicles = sorted(self.agents, key=lambda agent: -_eval_size(agent))
+            tasks = [(test, (_tested,))] + [(a.vehicle_id, (_evaluated,)) for a in vehicles]  # the largest first
+            scores = self.pool.run(_call, versions, tasks)
+            self._tested = (tuple(versions), scores.pop(test))
         return [
             Feedback(
                 vehicle_id=a.vehicle_id,
@@ -82,9 +103,25 @@ class LocalFleet:
             for a in self.agents
         ]
 
+    def test_accuracy(self, versions: Sequence[np.ndarray], preferred: np.ndarray) -> float:
+        """Return the evaluator's test score of ``versions`` by ``preferred``'s votes: the one a worker computed in
+        Step 1 if it scored these versions so, else computed here (the same number either way)."""
+        if self.evaluator is None:
+            raise RuntimeError("this fleet was built without the MEC's evaluator")
+        chosen = self.evaluator.chosen(versions, preferred)
+        tested, self._tested = self._tested, None
+        if (
+            tested is not None
+            and chosen == (0,) * len(chosen)
+            and len(tested[0]) == len(versions)
+            and all(a is b or np.array_equal(a, b) for a, b in zip(tested[0], versions))
+        ):
+            return tested[1]
+        return self.evaluator.score(versions, chosen)
+
     def execute(self, plan: RoundPlan, versions: Sequence[np.ndarray]) -> RoundOutcome:
         tasks = [(p.vehicle_id, (p.model_version, plan.round_index)) for p in plan.vehicles]
-        trained = self._run(_trained, versions, tasks, lambda agent: agent.data.num_samples)
+        trained = self._run(_trained, versions, tasks, _train_size)
         by_id = plan.by_id()
         uploads = {}
         for p in plan.vehicles:
@@ -104,6 +141,14 @@ class LocalFleet:
         return settle(plan, uploads)
 
 
+def _eval_size(agent: VehicleAgent) -> int:
+    return len(agent.data.eval_indices)
+
+
+def _train_size(agent: VehicleAgent) -> int:
+    return agent.data.num_samples
+
+
 def local_fleet(config: Config, setup: RunSetup, workers: int = 1, close_in_child: tuple[int, ...] = ()) -> LocalFleet:
     """Return the in-process fleet of ``setup``'s population; its vehicles' work on ``workers`` forked processes
     when more than one (close its ``pool``), which close the descriptors ``close_in_child`` (the run's lock)."""
@@ -112,8 +157,10 @@ def local_fleet(config: Config, setup: RunSetup, workers: int = 1, close_in_chil
         for v in setup.population.vehicles
     ]
     workers = min(workers, len(agents))
-    pool = WorkerPool(agents, setup.model, workers, config.training.threads, close_in_child) if workers > 1 else None
-    return LocalFleet(agents, setup.model, setup.algorithm, pool)
+    # the workers inherit the agents and, after them, the MEC's test split (LocalFleet.feedback)
+    targets = [*agents, setup.evaluator]
+    pool = WorkerPool(targets, setup.model, workers, config.training.threads, close_in_child) if workers > 1 else None
+    return LocalFleet(agents, setup.model, setup.algorithm, pool, setup.evaluator)
 
 
 def build_simulation(
@@ -122,7 +169,7 @@ def build_simulation(
     """Return the engine and in-process fleet for ``config`` (everything seeded)."""
     setup = prepare_run(config)
     fleet = local_fleet(config, setup, workers, close_in_child)
-    return build_engine(config, setup, fleet), fleet
+    return build_engine(config, setup, fleet, fleet.test_accuracy), fleet
 
 
 def run_simulation(

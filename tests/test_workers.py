@@ -105,3 +105,22 @@ def test_a_worker_never_holds_its_parents_run_directory(tmp_path):
         with WorkerPool([None], None, workers=1, close_in_child=(outputs.lock_descriptor,)) as pool:
             assert pool.run(_holds, [], [(0, (lock,))]) == {0: False}
         assert _holds(None, None, [], lock)  # and the run still holds it
+
+
+def test_with_one_version_a_worker_scores_the_test_split_beside_step_1(monkeypatch):
+    from cvfl.server.runner import GroupTestEvaluator
+    from cvfl.simulation import build_simulation
+
+    config = blobs_config(rounds=3, seed=2)
+    engine, fleet = build_simulation(config, workers=2)
+    try:
+        calls = []
+        score = GroupTestEvaluator.score
+        monkeypatch.setattr(GroupTestEvaluator, "score", lambda self, *a: calls.append(a) or score(self, *a))  # here
+        history = engine.run()
+    finally:
+        fleet.pool.close()
+    assert all(m["n_model_versions"] == 1 for m in history)
+    assert calls == []  # every round's test score came from a worker
+    one = run_simulation(config)[0]
+    assert [m["test_accuracy"] for m in history] == [m["test_accuracy"] for m in one]

@@ -46,11 +46,21 @@ class GroupTestEvaluator:
         self._groups = self.population.shift_groups
 
     def __call__(self, versions: Sequence[np.ndarray], preferred: np.ndarray) -> float:
-        scores = []
+        return self.score(versions, self.chosen(versions, preferred))
+
+    def chosen(self, versions: Sequence[np.ndarray], preferred: np.ndarray) -> tuple[int, ...]:
+        """Return the version each shift group's test split is scored on: the one most of its vehicles prefer."""
+        votes = []
         for g in range(self.population.num_groups):
             group = preferred[self._groups == g]
-            votes = np.bincount(group[group >= 0], minlength=len(versions))  # −1: did not report
-            set_flat(self.model, versions[int(votes.argmax())])
+            votes.append(int(np.bincount(group[group >= 0], minlength=len(versions)).argmax()))  # −1: did not report
+        return tuple(votes)
+
+    def score(self, versions: Sequence[np.ndarray], chosen: Sequence[int]) -> float:
+        """Return the mean over shift groups of the accuracy of version ``chosen[g]`` on group g's test split."""
+        scores = []
+        for g, version in enumerate(chosen):
+            set_flat(self.model, versions[version])
             scores.append(self.task.evaluate(self.model, self._x[g], self._y[g]))
         return float(np.mean(scores))
 
@@ -119,8 +129,14 @@ def initial_models(task: Task, first: np.ndarray, count: int, seed: int) -> np.n
     return np.stack(draws)
 
 
-def build_engine(config: Config, setup: RunSetup, fleet: Fleet) -> RoundEngine:
-    """Return the round engine of ``config`` driving ``fleet``."""
+def build_engine(
+    config: Config,
+    setup: RunSetup,
+    fleet: Fleet,
+    test_accuracy: Callable[[Sequence[np.ndarray], np.ndarray], float] | None = None,
+) -> RoundEngine:
+    """Return the round engine of ``config`` driving ``fleet``; its ``test_accuracy`` is ``setup.evaluator`` unless
+    given (a fleet that scores the test split beside its own work, with the same result)."""
     return RoundEngine(
         config,
         make_world(config),
@@ -128,7 +144,7 @@ def build_engine(config: Config, setup: RunSetup, fleet: Fleet) -> RoundEngine:
         setup.algorithm,
         setup.initial_params if setup.initial_models is None else setup.initial_models,
         setup.model_bits,
-        setup.evaluator,
+        setup.evaluator if test_accuracy is None else test_accuracy,
         setup.reference,
     )
 
