@@ -13,7 +13,6 @@ import pytest
 import torch
 from torch import nn
 
-from cvfl.learning.backprop import linear_chain
 from cvfl.learning.models import build_model, get_flat, set_flat
 from cvfl.learning.task import (
     accuracy,
@@ -148,47 +147,3 @@ def test_a_vehicles_step_1_scores_are_its_evaluations_and_losses_of_every_versio
     assert np.array_equal(accuracies, agent.evaluate(model, versions))
     assert np.array_equal(losses, agent.losses(model, versions))
     assert len(set(losses)) == 3
-
-
-@pytest.mark.parametrize("widths", [(784, 64, 64, 10), (8, 16, 10), (20, 10), (5, 9, 9, 9, 3)])
-@pytest.mark.parametrize("batch", [1, 7, 10, 33])
-def test_the_written_out_gradients_of_a_linear_relu_chain_are_autograds_bit_for_bit(widths, batch):
-    torch.manual_seed(batch)
-    layers: list[nn.Module] = [nn.Flatten()] if widths[0] == 784 else []
-    for i, (a, b) in enumerate(zip(widths, widths[1:])):
-        layers += [nn.Linear(a, b)] + ([nn.ReLU()] if i < len(widths) - 2 else [])
-    model = nn.Sequential(*layers)
-    x, y = torch.randn(batch, widths[0]), torch.randint(0, widths[-1], (batch,))
-    chain = linear_chain(model, x, y)
-    assert chain is not None
-    loss, grads = chain.loss_and_grads(x, y)
-    expected_loss = nn.functional.cross_entropy(model(x), y)
-    expected = torch.autograd.grad(expected_loss, list(model.parameters()))
-    assert torch.equal(loss, expected_loss.detach())
-    assert len(grads) == len(expected) and all(torch.equal(g, e) for g, e in zip(grads, expected))
-
-
-def test_only_a_plain_linear_relu_chain_without_hooks_skips_autograd():
-    x, y = torch.rand(4, 784), torch.randint(0, 10, (4,))
-    assert linear_chain(build_model("mlp"), x, y) is not None
-    assert linear_chain(build_model("cnn"), x, y) is None
-    assert linear_chain(nn.Sequential(nn.Linear(784, 10, bias=False)), x, y) is None
-    assert linear_chain(nn.Sequential(nn.Linear(784, 10), nn.Tanh(), nn.Linear(10, 10)), x, y) is None
-    assert linear_chain(nn.Sequential(nn.Linear(784, 10), nn.ReLU()), x, y) is None  # ends in a ReLU
-
-    class Residual(nn.Module):  # the same layers, another forward
-        def __init__(self):
-            super().__init__()
-            self.layers = nn.Sequential(nn.Linear(784, 10))
-
-        def forward(self, x):
-            return self.layers(x) + 1
-
-    assert linear_chain(Residual(), x, y) is None
-    hooked = build_model("mlp")
-    hooked.layers[3].register_forward_hook(lambda module, args, out: out * 2)
-    assert linear_chain(hooked, x, y) is None
-    frozen = build_model("mlp")
-    frozen.layers[1].bias.requires_grad_(False)
-    assert linear_chain(frozen, x, y) is None
-    assert linear_chain(build_model("mlp"), x.double(), y) is None

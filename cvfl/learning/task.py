@@ -19,7 +19,6 @@ from torch import nn
 from cvfl.core.config import Config, TrainingConfig
 from cvfl.core.errors import ConfigError
 from cvfl.core.plugins import build_plugin
-from cvfl.learning.backprop import linear_chain
 from cvfl.learning.models import build_model
 
 
@@ -88,9 +87,7 @@ def sgd_train(
     proximal = proximal_mu > 0
     if proximal and global_params is None:
         raise ValueError(f"proximal_mu = {proximal_mu} needs the global parameters it pulls towards")
-    # the MLP's gradients written out (autograd's kernels, bit for bit), without autograd's engine per batch
-    chain = None if proximal else linear_chain(model, features, labels)
-    params = chain.params if chain is not None else [p for p in model.parameters() if p.requires_grad]
+    params = [p for p in model.parameters() if p.requires_grad]
     step = _SGDStep(params, lr, momentum)
     model.train()
     total, batches = 0.0, 0
@@ -99,14 +96,9 @@ def sgd_train(
         order = torch.randperm(n, generator=generator)
         for start in range(0, n, batch_size):
             batch = order[start : start + batch_size]
-            grads: Sequence[torch.Tensor | None]
-            if chain is not None:
-                loss, grads = chain.loss_and_grads(features[batch], labels[batch])
-            else:
-                loss = nn.functional.cross_entropy(model(features[batch]), labels[batch])
-                objective = loss + proximal_term(model, global_params, proximal_mu) if proximal else loss
-                grads = torch.autograd.grad(objective, params, allow_unused=True)
-            step(grads)
+            loss = nn.functional.cross_entropy(model(features[batch]), labels[batch])
+            objective = loss + proximal_term(model, global_params, proximal_mu) if proximal else loss
+            step(torch.autograd.grad(objective, params, allow_unused=True))
             total += loss.item()
             batches += 1
     return total / max(batches, 1)
