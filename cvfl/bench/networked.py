@@ -3,7 +3,9 @@
 Both run the same config and seed back to back in this process's machine; the
 per-round wall time is each run's mean ``wall_seconds`` (round 1 excluded: it
 pays one-off warm-up in every process); start-up is the time from the launch to
-the server's ``started`` event (every vehicle joined). Vehicles run
+the server's ``started`` event (every vehicle joined). ``cvfl simulate`` runs twice: with
+its default workers (the machine's cores: ``ratio``) and with one (``ratio_workers1``), so
+each ratio says what parallelism each side had (decisions: ``ratio`` is the target's). Vehicles run
 ``per_process`` to a ``cvfl-vehicle`` process, as ``cvfl launch --per-process``. Each process logs its peak RSS (shared
 library pages counted in full in every process, so their sum is an upper bound)
 and its PSS (shared pages divided among the sharers: the sum is the real use).
@@ -23,6 +25,7 @@ from cvfl.core.config import Config
 from cvfl.launch import launch
 from cvfl.server.engine import metric_differences
 from cvfl.simulation import run_simulation
+from cvfl.vehicle.pool import default_workers
 
 _MEMORY = re.compile(r"peak RSS ([0-9.na]+) MiB, PSS ([0-9.na]+) MiB")
 
@@ -60,14 +63,19 @@ def _launch(config: Config, tls: bool, per_process: int) -> dict:
     }
 
 
-def run_networked_bench(config: Config, per_process: int, baseline_per_process: int | None = None) -> dict:
-    """Return per-round wall times of simulate and of launch over mTLS and in plaintext, their ratios, start-up
-    times, and memory (of the TLS run); with ``baseline_per_process``, also a TLS launch grouped that way."""
-    simulated, _ = run_simulation(config)
+def run_networked_bench(
+    config: Config, per_process: int, baseline_per_process: int | None = None, workers: int | None = None
+) -> dict:
+    """Return per-round wall times of simulate (on ``workers`` processes, default the machine's cores, and on one)
+    and of launch over mTLS and in plaintext, their ratios, start-up times, and memory (of the TLS run); with
+    ``baseline_per_process``, also a TLS launch grouped that way."""
+    workers = workers or default_workers()
+    simulated, _ = run_simulation(config, workers=workers)
+    single = simulated if workers == 1 else run_simulation(config, workers=1)[0]
     tls = _launch(config, tls=True, per_process=per_process)
     plaintext = _launch(config, tls=False, per_process=per_process)
-    runs = [simulated, tls["metrics"], plaintext["metrics"]]
-    simulate_s, launch_s, plain_s = (_mean_round_s(h) for h in runs)
+    runs = [simulated, tls["metrics"], plaintext["metrics"], single]
+    simulate_s, launch_s, plain_s, single_s = (_mean_round_s(h) for h in runs)
     peak = [v[0] for v in tls["vehicles"]]
     pss = [v[1] for v in tls["vehicles"]]
     server = tls["server"]
@@ -75,11 +83,17 @@ def run_networked_bench(config: Config, per_process: int, baseline_per_process: 
         "vehicles": config.run.vehicles,
         "rounds": config.run.rounds,
         "vehicles_per_process": per_process,
+        # the parallelism of each side: simulate's worker processes; launch's vehicle processes (one compute thread
+        # each) beside its server
+        "simulate_workers": workers,
+        "launch_vehicle_processes": -(-config.run.vehicles // per_process),
         "vehicle_processes_reporting_memory": len(tls["vehicles"]),
         "startup_s": tls["startup_s"],  # launch start → every vehicle joined (over mTLS)
         "simulate_s_per_round": simulate_s,
+        "simulate_workers1_s_per_round": single_s,
         "launch_s_per_round": launch_s,
-        "ratio": launch_s / simulate_s,  # over mTLS, as cvfl launch runs by default
+        "ratio": launch_s / simulate_s,  # over mTLS, as cvfl launch runs by default, against simulate's default
+        "ratio_workers1": launch_s / single_s,  # against simulate on one process
         "launch_insecure_s_per_round": plain_s,
         "ratio_insecure": plain_s / simulate_s,
         "vehicle_process_peak_rss_mib_max": max(peak, default=float("nan")),

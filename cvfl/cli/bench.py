@@ -162,14 +162,16 @@ def bench_launch(
     baseline_per_process: int | None = typer.Option(
         None, help="Also launch with this many vehicles per process (1: a process per vehicle) and compare start-up."
     ),
+    workers: opt.Workers = None,
     set_: opt.Set = None,
 ) -> None:
-    """Compare networked rounds (cvfl launch) with in-process rounds (cvfl simulate); start-up; memory per process."""
+    """Compare networked rounds (cvfl launch) with in-process rounds (cvfl simulate on --workers processes, and on
+    one); start-up; memory per process."""
     from cvfl.bench.networked import run_networked_bench
     from cvfl.launch import per_process_count
 
     cfg = load_config(None, set_ or [], vehicles=vehicles, rounds=rounds, seed=seed)
-    result = run_networked_bench(cfg, per_process_count(per_process, vehicles), baseline_per_process)
+    result = run_networked_bench(cfg, per_process_count(per_process, vehicles), baseline_per_process, workers)
     print_key_values(f"networked vs in-process: {vehicles} vehicles, {rounds} rounds", result)
 
 
