@@ -202,12 +202,8 @@ class VehicleSession:
         """Return the first model version of ``round_index``, the next round: the server answers once that round
         opens, before it sends its EVALUATE messages (one call, no retry: a vehicle that needs it fetches it)."""
         request = pb.FetchModelRequest(protocol_version=PROTOCOL_VERSION, round=round_index, model_version=0)
-        try:
-            call = self.mec.FetchModel(request, timeout=self.grace_s)
-            return _model([chunk async for chunk in call], self.limits)
-        except grpc.RpcError as exc:  # the run ended, or the round came later than the grace: fetched when needed
-            log.info("vehicle %d: prefetch of round %d's model: %s", self.vehicle_id, round_index, exc.code().name)
-            raise
+        call = self.mec.FetchModel(request, timeout=self.grace_s)
+        return _model([chunk async for chunk in call], self.limits)
 
     async def _evaluate(self, instruction: pb.Instruction) -> None:
         versions = [
