@@ -239,39 +239,6 @@ def test_a_vehicle_cancelled_while_it_downloads_does_not_cancel_the_download_its
     asyncio.run(scenario())
 
 
-def test_a_prefetched_model_is_the_one_the_vehicles_get_and_a_failed_prefetch_leaves_them_to_fetch_it():
-    import asyncio
-
-    import numpy as np
-
-    from cvfl.vehicle.host import ModelCache
-
-    cache, calls = ModelCache(), []
-
-    def fetch_as(name, fails=False):
-        async def fetch():
-            calls.append(name)
-            await asyncio.sleep(0.05)
-            if fails:
-                raise RuntimeError(f"{name} refused")
-            return np.full(2, len(calls), np.float32)
-
-        return fetch
-
-    async def scenario():
-        cache.prefetch(2, 0, fetch_as("prefetch"))
-        cache.prefetch(2, 0, fetch_as("again"))  # under way: not started twice
-        got = await asyncio.gather(*(cache.get(2, 0, fetch_as(n)) for n in "ab"))
-        assert calls == ["prefetch"] and all(g is got[0] for g in got)
-        cache.prefetch(2, 0, fetch_as("here already"))  # downloaded: nothing to do
-        cache.prefetch(3, 0, fetch_as("failing prefetch", fails=True))
-        await asyncio.sleep(0.1)  # it failed, and nobody awaited it
-        assert (await cache.get(3, 0, fetch_as("c")))[0] == 3
-        assert calls == ["prefetch", "failing prefetch", "c"]
-
-    asyncio.run(scenario())
-
-
 @pytest.mark.slow
 def test_a_host_given_another_vehicles_certificate_under_a_name_starts_none(tmp_path):
     import shutil

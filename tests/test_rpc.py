@@ -512,44 +512,6 @@ def test_step_1_carries_small_models_inside_evaluate_and_leaves_large_ones_to_fe
     stream.cancel()
 
 
-def test_a_fetch_of_the_next_round_waits_for_its_step_1_and_one_further_ahead_is_refused(grpc_loopback):
-    import threading
-
-    from cvfl.transport.wire import read_tensor
-
-    parameters, limit = 20_000, 1 << 20  # 80 KB: fetched, not carried inside EVALUATE
-    fleet = RemoteFleet("", parameters, 10, vehicles=1, grace_s=10.0, max_message_bytes=limit)
-    stub = rpc.MecStub(grpc_loopback.mec(fleet, limit))
-    stub.Join(pb.JoinRequest(protocol_version=1, vehicle_id=0, v2v_address="127.0.0.1:9000"))
-    session = _Session(stub)
-    session.send(subscribe=_subscribe(0))
-    fleet.wait_for_vehicles(1, 10)
-    step_1 = threading.Thread(target=lambda: fleet.feedback(1, [_delta(1, parameters)]))
-    step_1.start()
-    assert next(session.stream).round == 1
-    session.send(feedback=_feedback(0, 1))
-    step_1.join(10)
-
-    def fetch(round_index):
-        request = pb.FetchModelRequest(protocol_version=1, round=round_index, model_version=0)
-        return read_tensor(stub.FetchModel(request, timeout=10), Limits(num_parameters=parameters))
-
-    _expect(lambda: fetch(3), C.FAILED_PRECONDITION, "future round 3")  # two rounds ahead: refused at once
-    fetched = []
-    prefetch = threading.Thread(target=lambda: fetched.append(fetch(2)))
-    prefetch.start()
-    prefetch.join(0.5)
-    assert prefetch.is_alive() and not fetched  # round 2 has not opened: the fetch waits for it
-    step_1 = threading.Thread(target=lambda: fleet.feedback(2, [_delta(2, parameters)]))
-    step_1.start()
-    prefetch.join(10)
-    np.testing.assert_array_equal(fetched[0], _delta(2, parameters))  # round 2's model, as it opened
-    assert next(session.stream).round == 2
-    session.send(feedback=_feedback(0, 2))
-    step_1.join(10)
-    session.close()
-
-
 def test_a_vehicle_refuses_an_evaluate_whose_models_do_not_match_its_versions():
     from types import SimpleNamespace
 

@@ -123,7 +123,6 @@ class RemoteFleet:
         self.plans: dict[int, VehiclePlan] = {}
         self.uploads: dict[int, Upload] = {}  # this round's uploads, on time or not, by sender
         self._awaiting: set[int] = set()  # connected vehicles whose feedback or upload the round still waits for
-        self._next_round = asyncio.Event()  # set (on the service loop) when the next round opens: prefetches wait
         self.time_scale = time_scale  # network.time_scale: vehicles wait the emulated durations × this
         self.on_plan = on_plan  # called with each RoundPlan before its instructions go out
         self.on_join = on_join  # called with the id of each vehicle that (re)subscribes
@@ -273,11 +272,8 @@ class RemoteFleet:
             log.info("vehicle %d disconnected", link.vehicle_id)
 
     async def _fetch_model(self, raw: bytes, context, caller: Caller) -> AsyncIterator[pb.TensorChunk]:
-        """Stream a model version of this round; one of the next round once that round opens (a host's prefetch)."""
         request = parse(pb.FetchModelRequest, raw, self.limits)
         check_protocol(request.protocol_version, "vehicle")
-        if request.round == self.round + 1 > 1:  # this round's event: the loop sets it as the next round opens
-            await self._next_round.wait()
         with self._cond:
             if caller.vehicle_id is not None and not self._is_connected(caller.vehicle_id):
                 log.warning("refused FetchModel: vehicle %d has no session", caller.vehicle_id)
@@ -323,19 +319,19 @@ class RemoteFleet:
                     f"vehicle {request.vehicle_id} already reported for round {request.round}",
                 )
             # each accuracy in [0, 1], one count per class ≥ 0, batch_seconds finite ≥ 0: the bounds saw to it
-            preferences = np.array(list(request.preferences), dtype=np.float64)  # a list: 3× faster than the field
+            preferences = np.array(request.preferences, dtype=np.float64)
             if preferences.shape != (len(self.versions),):
                 raise Rejected(
                     grpc.StatusCode.INVALID_ARGUMENT,
                     f"feedback needs one accuracy per model version ({len(self.versions)}), got {len(preferences)}",
                 )
-            losses = np.array(list(request.losses), dtype=np.float64)  # finite, ≥ 0: the bounds saw to it
+            losses = np.array(request.losses, dtype=np.float64)  # finite, ≥ 0: the bounds saw to it
             if losses.shape not in ((0,), (len(self.versions),)):
                 raise Rejected(
                     grpc.StatusCode.INVALID_ARGUMENT,
                     f"feedback needs one loss per model version ({len(self.versions)}) or none, got {len(losses)}",
                 )
-            histogram = np.array(list(request.label_histogram), dtype=np.int64)
+            histogram = np.array(request.label_histogram, dtype=np.int64)
             if histogram.sum() != request.num_samples:
                 raise Rejected(
                     grpc.StatusCode.INVALID_ARGUMENT, "feedback needs a label histogram summing to num_samples"
@@ -478,7 +474,6 @@ class RemoteFleet:
             self.feedbacks = {}
             targets = self._connected()
             self._awaiting = set(targets)
-            event_loop().call_soon_threadsafe(self._open_next)  # before the EVALUATE messages: prefetches go first
             evaluate = pb.Instruction(
                 kind=pb.Instruction.EVALUATE,
                 round=round_index,
@@ -489,11 +484,6 @@ class RemoteFleet:
             self._cond.wait_for(lambda: not self._awaiting, timeout=self.grace_s)
             self.phase, self._awaiting = "idle", set()
             return [self.feedbacks[k] for k in sorted(self.feedbacks)]
-
-    def _open_next(self) -> None:
-        """On the service loop: the next round has opened; wake the fetches that wait for it."""
-        opened, self._next_round = self._next_round, asyncio.Event()
-        opened.set()
 
     def _inline_models(self) -> list[pb.TensorChunk]:
         """Return the versions as EVALUATE carries them: whole, when all of them fit in INLINE_MODEL_BYTES."""
@@ -617,7 +607,6 @@ class RemoteFleet:
             )
             self._cond.wait_for(lambda: not self._live, timeout=self.grace_s)
             send_all([(link, None) for link in self.links.values()])  # release any stream still held
-        event_loop().call_soon_threadsafe(self._open_next)  # no next round: a fetch waiting for one is refused
 
 
 def peer_host(peer: str) -> str:

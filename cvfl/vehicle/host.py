@@ -86,14 +86,6 @@ class ModelCache:
                 raise download.failed  # our own fetch failed (or the loop is stopping): the caller hears why
         return self._models[key]
 
-    def prefetch(self, round_index: int, version: int, fetch: Callable[[], Awaitable[np.ndarray]]) -> None:
-        """Start downloading model ``version`` of ``round_index`` now, unless it is here or under way: the vehicles
-        that need it later await this download. A failed prefetch is forgotten (they fetch it themselves)."""
-        key = (round_index, version)
-        if key not in self._models and key not in self._fetching:
-            download = self._fetching[key] = _Download(fetch)
-            download.task = asyncio.ensure_future(self._download(key, download))
-
     async def _download(self, key: tuple[int, int], download: _Download) -> None:
         try:
             params = await download.fetch()

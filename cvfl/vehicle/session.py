@@ -198,20 +198,11 @@ class VehicleSession:
                 log.warning("vehicle %d: fetching model %d: %s; retrying", self.vehicle_id, version, exc.code().name)
                 await asyncio.sleep(0.5)
 
-    async def _prefetch(self, round_index: int) -> np.ndarray:
-        """Return the first model version of ``round_index``, the next round: the server answers once that round
-        opens, before it sends its EVALUATE messages (one call, no retry: a vehicle that needs it fetches it)."""
-        request = pb.FetchModelRequest(protocol_version=PROTOCOL_VERSION, round=round_index, model_version=0)
-        call = self.mec.FetchModel(request, timeout=self.grace_s)
-        return _model([chunk async for chunk in call], self.limits)
-
     async def _evaluate(self, instruction: pb.Instruction) -> None:
         versions = [
             await self.shared.models.get(instruction.round, v, fetch)
             for v, fetch in enumerate(self._sources(instruction))
         ]
-        if not instruction.models and instruction.round <= self.rounds:  # fetched: so will the next round's be
-            self.shared.models.prefetch(instruction.round + 1, 0, lambda: self._prefetch(instruction.round + 1))
         self.head.begin(instruction.round, None)
         preferences, losses = await self.shared.compute.run(
             lambda: (self.agent.evaluate(self.model, versions), self.agent.losses(self.model, versions))
