@@ -205,7 +205,7 @@ class VehicleSession:
         ]
         self.head.begin(instruction.round, None)
         preferences, losses = await self.shared.compute.run(
-            lambda: (self.agent.evaluate(self.model, versions), self.agent.losses(self.model, versions))
+            lambda: self.agent.scores(self.model, versions)  # one pass per version, as cvfl simulate
         )
         feedback = pb.Feedback(
             protocol_version=PROTOCOL_VERSION,
