@@ -21,11 +21,12 @@ lint: install
 	$(PYTHON) -m ruff format --check .
 	$(PYTHON) -m mypy
 
-# -n: TEST_JOBS workers (pytest-xdist; tests that share the machine's docker or namespaces keep to one);
+# scripts/test.sh: the tests marked `waits` (a clock's time, hardly any CPU) in a lane of their own beside the
+# others on TEST_JOBS pytest-xdist workers (tests that share the machine's docker or namespaces keep to one);
 # -rs: why each skipped test was skipped; --durations=15: the slowest tests
 TEST_JOBS ?= 2
 test: install lint
-	$(PYTHON) -m pytest -n $(TEST_JOBS) --dist loadgroup -rs --durations=15
+	PYTHON=$(PYTHON) TEST_JOBS=$(TEST_JOBS) ./scripts/test.sh -rs --durations=15
 
 # lint too: about 30 s of CPU on a fresh checkout and 2 s once mypy's cache is warm (an edit-test loop's case),
 # and the loop is where a style or type error is cheapest to fix; `make test` would refuse it later anyway

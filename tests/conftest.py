@@ -5,6 +5,9 @@ Markers (registered in ``pyproject.toml``):
 - ``slow``: the test starts processes (the CLI, servers, vehicles, builds), network
   namespaces or takes many seconds; ``make test-fast`` (``pytest -m "not slow"``)
   leaves it out, ``make test`` runs it.
+- ``waits``: the test's time is a clock's (a keepalive, a reconnect window, rounds of emulated seconds),
+  not computing; ``make test`` (``scripts/test.sh``) runs these in a pytest of their own beside the
+  others. Such a test is ``slow`` too, and shares no module fixture or machine-wide group (checked).
 - ``fmnist``: the test needs the real Fashion-MNIST; where ``cvfl`` cannot find it
   the test is skipped with the reason ``locate_dataset`` gives (where it looked,
   how to get it). Tests that only need *a* task use :data:`BLOBS` instead.
@@ -91,6 +94,10 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         # worker, or every worker that runs one of them makes it again (two 11-process launches instead of one)
         if group := HOST_WIDE.get(item.path.name) or _shares_a_fixture(item):
             item.add_marker(pytest.mark.xdist_group(group))
+            if item.get_closest_marker("waits"):  # scripts/test.sh runs these in a pytest of their own, at once
+                raise pytest.UsageError(f"{item.nodeid} is marked waits, but shares {group!r} with other tests")
+        if item.get_closest_marker("waits") and not item.get_closest_marker("slow"):
+            raise pytest.UsageError(f"{item.nodeid} is marked waits: it is slow too (`make test-fast` leaves it out)")
     wanting = [item for item in items if item.get_closest_marker("fmnist")]
     if wanting and (reason := fashion_mnist_missing()):
         for item in wanting:

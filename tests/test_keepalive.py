@@ -19,6 +19,7 @@ from tests.conftest import CvflServer, blobs_config
 
 
 @pytest.mark.slow
+@pytest.mark.waits  # two processes, then up to KEEPALIVE_S + KEEPALIVE_TIMEOUT_S of a stopped vehicle's silence
 def test_a_stopped_vehicle_is_dropped_within_keepalive_time_and_timeout(tmp_path):
     config = blobs_config(vehicles=2)  # the server waits for the second vehicle: no round interferes
     with CvflServer(config, tmp_path) as server:

@@ -53,6 +53,7 @@ def _attempts(options: list, window_s: float) -> int:
 
 
 @pytest.mark.slow
+@pytest.mark.waits  # a 60 s window of a waiting call: no CPU to speak of
 def test_a_refused_client_keeps_trying_at_least_every_reconnect_cap():
     # gRPC's default, at its quickest (−20 % each), tries 9 times in 60 s; ours, at its slowest (+20 %), 12 times
     assert _attempts(channel_options(1024), WINDOW_S) >= WINDOW_S / (1.2 * RECONNECT_MAX_S) + 1
