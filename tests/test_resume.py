@@ -87,10 +87,19 @@ def _metrics(out) -> list[dict]:
     return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
 
 
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    """The metrics and the directory of :func:`_config`'s run, uninterrupted and in-process: made once, it is what
+    every killed, resumed or contended run of that config must equal."""
+    out = tmp_path_factory.mktemp("uninterrupted")
+    config, _ = _config(out)
+    return run_simulation(config, out / "run")[0], out / "run"
+
+
 @pytest.mark.parametrize("kill_after", [2, 5])
-def test_a_killed_simulation_resumes_to_the_uninterrupted_run(tmp_path, kill_after):
-    config, path = _config(tmp_path)
-    uninterrupted, _ = run_simulation(config, tmp_path / "uninterrupted")
+def test_a_killed_simulation_resumes_to_the_uninterrupted_run(tmp_path, kill_after, uninterrupted):
+    _, path = _config(tmp_path)
+    uninterrupted, uninterrupted_out = uninterrupted
     out = tmp_path / "run"
     killed_at = _kill_after(_start(path, out), out, kill_after)
     assert killed_at < ROUNDS, "the run finished before it was killed"
@@ -102,7 +111,7 @@ def test_a_killed_simulation_resumes_to_the_uninterrupted_run(tmp_path, kill_aft
     resumed = run_cli("simulate", "--config", str(path), "--out", str(out), "--quiet", "--resume")
     assert resumed.returncode == 0, resumed.stderr
     assert_same_metrics(_metrics(out), uninterrupted)
-    assert (out / "rounds.jsonl").read_text() == (tmp_path / "uninterrupted" / "rounds.jsonl").read_text()
+    assert (out / "rounds.jsonl").read_text() == (uninterrupted_out / "rounds.jsonl").read_text()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["rounds"] == ROUNDS and 0 < summary["resumed_from_round"] < ROUNDS
     assert summary["final_test_accuracy"] == pytest.approx(uninterrupted[-1]["test_accuracy"], abs=1e-6)
@@ -118,8 +127,8 @@ def test_resume_refuses_another_configuration(tmp_path):
     assert "needs the run's own configuration" in one_line_error(result, ExitCode.CHECKPOINT)
 
 
-def test_a_second_run_on_a_busy_out_is_refused_naming_the_holder(tmp_path):
-    config, path = _config(tmp_path)
+def test_a_second_run_on_a_busy_out_is_refused_naming_the_holder(tmp_path, uninterrupted):
+    _, path = _config(tmp_path)
     out = tmp_path / "run"
     first = _start(path, out)
     try:
@@ -132,7 +141,7 @@ def test_a_second_run_on_a_busy_out_is_refused_naming_the_holder(tmp_path):
     finally:
         if first.poll() is None:
             first.kill()
-    assert_same_metrics(_metrics(out), run_simulation(config)[0])  # the first run's outputs are whole
+    assert_same_metrics(_metrics(out), uninterrupted[0])  # the first run's outputs are whole
 
 
 @pytest.fixture
@@ -180,6 +189,10 @@ def test_a_full_disk_is_one_line_and_keeps_the_last_checkpoint(tmp_path, tmpfs):
     assert checkpoint.round_index in (done - 1, done)  # and of the last complete round
 
 
+HOSTS = ("0-2", "3-5")
+"""The 6 vehicles of the server-restart tests, as two ``cvfl-vehicle --vehicle-ids`` processes."""
+
+
 def test_a_killed_server_resumes_to_the_uninterrupted_run(tmp_path):
     config = blobs_config(
         "world.mobility=continuous",
@@ -193,8 +206,10 @@ def test_a_killed_server_resumes_to_the_uninterrupted_run(tmp_path):
     uninterrupted, _ = run_simulation(config)
     server = CvflServer(config, tmp_path)
     try:
-        for _ in range(config.run.vehicles):
-            server.start_vehicle()
+        # the fleet as two processes of three vehicles (--vehicle-ids): each vehicle its own identity and session,
+        # the torch import and the data set once a process (decisions #191)
+        for hosted in HOSTS:
+            server.start_vehicle(vehicle_ids=hosted)
         while server.next("round")["metrics"]["round"] < 2:
             pass
         while not (server.out / "checkpoint.npz").exists():
@@ -206,8 +221,8 @@ def test_a_killed_server_resumes_to_the_uninterrupted_run(tmp_path):
         server.stop()
     # a new server on another port, new vehicle processes: they join the resumed run like any run
     with CvflServer(config, tmp_path, server_args=["--resume"]) as resumed:
-        for _ in range(config.run.vehicles):
-            resumed.start_vehicle()
+        for hosted in HOSTS:
+            resumed.start_vehicle(vehicle_ids=hosted)
         summary = resumed.next("done")["summary"]
         assert resumed.process.wait(timeout=60) == 0
         assert summary["resumed_from_round"] >= 2
@@ -233,7 +248,7 @@ def test_vehicles_ride_out_a_server_restart(tmp_path, kill_after):
     )
     uninterrupted, _ = run_simulation(config)
     first = CvflServer(config, tmp_path)
-    vehicles = [first.start_vehicle(vehicle_id=k) for k in range(config.run.vehicles)]
+    vehicles = [first.start_vehicle(vehicle_ids=hosted) for hosted in HOSTS]  # each vehicle reconnects on its own
     try:
         while first.next("round")["metrics"]["round"] < kill_after:
             pass
@@ -256,8 +271,9 @@ def test_vehicles_ride_out_a_server_restart(tmp_path, kill_after):
     assert_same_metrics(resumed.metrics(), uninterrupted)
 
 
+@pytest.mark.waits  # a frozen server: the vehicles wait out the keepalive (20 s) and network.reconnect_s
 def test_a_vehicle_gives_up_on_a_frozen_server_in_one_line(tmp_path):
-    config = blobs_config("network.reconnect_s=3", vehicles=4, rounds=30, seed=2)
+    config = blobs_config("network.reconnect_s=3", vehicles=2, rounds=30, seed=2)  # its waiting lane's CPU: 3 processes
     server = CvflServer(config, tmp_path)
     try:
         vehicles = [server.start_vehicle(vehicle_id=k, log_name=f"v{k}.log") for k in range(config.run.vehicles)]
