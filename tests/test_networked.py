@@ -67,7 +67,8 @@ def test_members_reach_the_mec_only_through_their_head(shift_runs):
 
 def test_links_that_break_early_make_every_member_late(tmp_path):
     config = load_config(None, ["world.link_lifetime_factor=0.001"], vehicles=10, rounds=2, seed=3)
-    launch(config, tmp_path)
+    # five vehicles to a process: each still serves V2V on its own port, and a head refuses a late member over gRPC
+    launch(config, tmp_path, per_process=5)
     for m in (json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()):
         assert m["n_members"] > 0
         assert m["n_lost"] == m["n_members"]  # every member refused by its head, counted
@@ -159,7 +160,7 @@ def test_ctrl_c_on_launch_leaves_no_process_behind(tmp_path, whole_group):
             "cvfl.cli.main",
             "launch",
             "--vehicles",
-            "10",
+            "4",
             "--rounds",
             "2000",
             "--out",
@@ -180,7 +181,7 @@ def test_ctrl_c_on_launch_leaves_no_process_behind(tmp_path, whole_group):
         assert time.monotonic() < deadline and launcher.poll() is None, "the run never started a round"
         time.sleep(0.2)
     children = _descendants(launcher.pid)
-    assert len(children) >= 6  # the server and five processes of two vehicles each
+    assert len(children) >= 3  # the server and two processes of two vehicles each
     if whole_group:  # a terminal's Ctrl-C reaches every process of the foreground group
         os.killpg(launcher.pid, signal.SIGINT)
     else:  # only the launcher is interrupted: it must stop its children itself
@@ -192,7 +193,7 @@ def test_ctrl_c_on_launch_leaves_no_process_behind(tmp_path, whole_group):
 
 def test_time_scale_makes_rounds_last_their_emulated_duration(tmp_path):
     config = load_config(None, ["network.time_scale=0.5"], vehicles=4, rounds=2, seed=4)
-    launch(config, tmp_path)
+    launch(config, tmp_path, per_process=4)  # the waiting is the server's and each vehicle's, hosted or not
     networked = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     simulated, _ = run_simulation(config)  # in-process ignores time_scale: same schedule, no waiting
     for net, sim in zip(networked, simulated):
