@@ -1,7 +1,7 @@
 """`cvfl launch` ≡ `cvfl simulate` on every non-timing metric for the server-side baselines of issue 26
 (fedavg-sampled, hierfavg, cfl, feddrift).
 
-Real processes on loopback (a server and six vehicles) on the tiny task of tests/blobs.py, against the
+Real processes on loopback (a server and six vehicles, three to a process) on the tiny task of tests/blobs.py, against the
 in-process run of the same config and seed, as in tests/test_launch_equivalence.py.
 """
 
@@ -13,13 +13,15 @@ from cvfl.launch import launch
 from cvfl.simulation import run_simulation
 from tests.conftest import assert_same_metrics, blobs_config
 
-pytestmark = pytest.mark.slow  # 7-process runs
+pytestmark = pytest.mark.slow  # 3-process runs
 
 SMALL = {"vehicles": 6, "rounds": 3}
 
 
 def _launched(config, out) -> list[dict]:
-    launch(config, out)
+    # three vehicles to a process (--per-process): each its own identity, session and V2V service, and what is
+    # compared, the metrics over the wire, unchanged; the torch import and the data set once a process (#191)
+    launch(config, out, per_process=3)
     return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
 
 

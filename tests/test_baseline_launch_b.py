@@ -4,7 +4,7 @@ FedProx's µ reaches each vehicle process only in the configuration the server s
 proximal term trains it on both tiers: a vehicle that trained without it would upload other weights, and
 every later round's metrics would differ. IFCA's vehicles report every version's loss in their Step 1 feedback
 over the wire, and the MEC plans each on the version of least loss: a loss lost or misread on the way would
-send a vehicle to train another version. Real processes on loopback (a server and six vehicles) on the tiny
+send a vehicle to train another version. Real processes on loopback (a server and six vehicles, three to a process) on the tiny
 task of tests/blobs.py, against the in-process run of the same config and seed.
 """
 
@@ -16,13 +16,15 @@ from cvfl.launch import launch
 from cvfl.simulation import run_simulation
 from tests.conftest import assert_same_metrics, blobs_config
 
-pytestmark = pytest.mark.slow  # 7-process runs
+pytestmark = pytest.mark.slow  # 3-process runs
 
 SMALL = ("training.local_epochs=1",)
 
 
 def _launched(config, out) -> list[dict]:
-    launch(config, out)
+    # three vehicles to a process (--per-process): each its own identity, session and V2V service, and what is
+    # compared, the metrics over the wire, unchanged; the torch import and the data set once a process (#191)
+    launch(config, out, per_process=3)
     return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
 
 

@@ -8,7 +8,7 @@ from cvfl.launch import launch
 from cvfl.simulation import run_simulation
 from tests.conftest import assert_same_metrics, blobs_config
 
-pytestmark = pytest.mark.slow  # a server and ten vehicle processes
+pytestmark = pytest.mark.slow  # a server and ten vehicles in two processes
 
 
 def test_a_sumo_run_is_the_same_over_the_network(tmp_path, monkeypatch):
@@ -23,7 +23,7 @@ def test_a_sumo_run_is_the_same_over_the_network(tmp_path, monkeypatch):
         seed=5,
     )
     simulated, _ = run_simulation(config)
-    launch(config, tmp_path / "run")
+    launch(config, tmp_path / "run", per_process=5)  # five vehicles to a process, each its own session (#191)
     networked = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert sum(m["n_vehicles_left"] for m in simulated) > 0
     assert sum(m["n_lost_trajectory"] for m in simulated) > 0
