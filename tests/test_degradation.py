@@ -174,6 +174,8 @@ def test_launch_ends_degraded_as_simulate_does_and_fails_on_degraded(tmp_path):
         "--out",
         str(tmp_path / "run"),
         "--fail-on-degraded",
+        "--per-process",  # the three vehicles in one process: the launcher's exit code is under test, not hosting
+        "3",
         env=BLOBS_ENV,
         timeout_s=300,
     )

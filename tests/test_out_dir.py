@@ -73,7 +73,10 @@ def test_resume_alone_continues_with_the_runs_own_config(tmp_path):
 def test_launch_resume_alone_continues_with_the_runs_own_config(tmp_path):
     out = tmp_path / "run"
     uninterrupted = stopped_run(out)
-    result = run_cli("launch", "--out", str(out), "--resume", "--insecure", "--quiet", env=ENV, timeout_s=300)
+    # its four vehicles in one process (--per-process): what is tested is the launcher's own config, not the hosting
+    result = run_cli(
+        "launch", "--out", str(out), "--resume", "--insecure", "--quiet", "--per-process", "4", env=ENV, timeout_s=300
+    )
     assert result.returncode == 0, result.stderr
     assert_same_metrics(_metrics(out), uninterrupted)
 
