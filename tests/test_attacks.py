@@ -116,8 +116,8 @@ def test_a_vehicle_started_with_attack_behaves_as_its_twin_in_simulate(tmp_path)
     )
     simulated, _ = run_simulation(twin)
     with CvflServer(config, tmp_path) as server:
-        for k in range(6):
-            server.start_vehicle(*(["--attack", "sign-flip", "--attack-scale", "5"] if k == 2 else []), vehicle_id=k)
+        server.start_vehicle("--attack", "sign-flip", "--attack-scale", "5", vehicle_id=2)
+        server.start_vehicle(vehicle_ids="0,1,3-5")  # the honest five in one process, each its own session
         server.next("done")
         assert server.process.wait(timeout=60) == 0
         networked = server.metrics()

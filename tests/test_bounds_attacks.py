@@ -84,9 +84,9 @@ def test_a_vehicle_advertising_a_bad_v2v_address_is_refused_in_one_line_at_a_bou
             f"after ({flood_s:.1f} s)"
         )
         assert after_mib - before_mib < RSS_BOUND_MIB
-        # the honest vehicle of that certificate, and the others: the run is the in-process one
-        for k in range(config.run.vehicles):
-            server.start_vehicle(vehicle_id=k)
+        # the honest vehicle of that certificate, and the others (one process hosting the three, each its own
+        # session): the run is the in-process one
+        server.start_vehicle(vehicle_ids=f"0-{config.run.vehicles - 1}")
         summary = server.next("done")["summary"]
         assert server.process.wait(timeout=120) == 0
         assert summary["vehicles_joined"] == 3 and summary["vehicles_lost"] == 0

@@ -131,8 +131,8 @@ def test_never_sending_calls_from_a_peer_not_in_the_run_cost_the_honest_run_noth
             held=HELD // len(channels),
         ) as silent:
             time.sleep(1.0)  # the attack is on before the first vehicle comes
-            for k in range(config.run.vehicles):
-                server.start_vehicle(vehicle_id=k, log_name=f"honest-{k}.log")
+            # the honest fleet in one process (each vehicle its own session): the attack is on the MEC alone
+            server.start_vehicle(vehicle_ids=f"0-{config.run.vehicles - 1}", log_name="honest-all.log")
             summary = server.next("done")["summary"]
             ended = list(silent.ended)  # while the server served (after it, calls end UNAVAILABLE or CANCELLED)
             assert server.process.wait(timeout=120) == 0

@@ -249,8 +249,7 @@ def test_two_hundred_idle_streams_from_an_enrolled_vehicle_change_nothing(tmp_pa
         for thread in threads:
             thread.start()
         try:
-            for k in range(config.run.vehicles):
-                server.start_vehicle(vehicle_id=k)
+            server.start_vehicle(vehicle_ids=f"0-{config.run.vehicles - 1}")  # the fleet as one process, each its own
             summary = server.next("done")["summary"]
             during = list(refused)  # while the server served (after it, calls end UNAVAILABLE)
             assert server.process.wait(timeout=120) == 0
