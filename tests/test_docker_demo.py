@@ -127,32 +127,54 @@ def _by_service(codes: dict[str, int]) -> dict[str, list[int]]:
     return grouped
 
 
-def test_a_compose_run_is_cvfl_simulate_of_its_config_over_mutual_tls(engine, tmp_path):
-    # --scale vehicle=N with VEHICLES=N: the replicas claim certificates 0..N-1 of the PKI volume
+@pytest.fixture(scope="module")
+def surplus_run(engine, tmp_path_factory):
+    """One compose run of 3 vehicles and 3 rounds with a fourth replica beyond VEHICLES, and what the two tests
+    below read of it: the exit codes, the server's health checks and log, each replica's log, the outputs."""
+    # --scale vehicle=N+1 with VEHICLES=N: the replicas claim certificates 0..N-1 of the PKI volume, one is left out
     with ComposeRun(engine, VEHICLES=3, ROUNDS=3, SEED=2) as run:
-        run.up("--scale", "vehicle=3")
-        codes = _by_service(run.wait())
+        run.up("--scale", "vehicle=4")
+        codes = run.wait()
         server = run.container("server")
-        assert codes == {"server": [0], "vehicle": [0, 0, 0]}, run.logs(server)
-        assert run.project.exit_code(run.container("certs")) == 0
         health = json.loads(
             engine.docker("inspect", "-f", "{{json .State.Health}}", server, capture_output=True, text=True).stdout
         )
-        assert any(check["ExitCode"] == 0 for check in health["Log"]), health  # the vehicles waited for it
-        networked, summary, out = run.outputs(tmp_path)
-        assert docker_demo.transport_problems(run.logs(server), summary, 3) == []
-        joined = [
-            int(m[1])
-            for c in run.project.containers("vehicle")
-            for m in re.finditer(r"vehicle (\d+) joined", run.logs(c))
-        ]
-        assert sorted(joined) == [0, 1, 2]  # one certificate each
+        vehicles = {c: (run.project.exit_code(c), run.logs(c)) for c in run.project.containers("vehicle")}
+        networked, summary, out = run.outputs(tmp_path_factory.mktemp("surplus"))
+        return {
+            "codes": _by_service(codes),
+            "certs": run.project.exit_code(run.container("certs")),
+            "health": health,
+            "server_log": run.logs(server),
+            "vehicles": vehicles,
+            "networked": networked,
+            "summary": summary,
+            "out": out,
+        }
+
+
+def test_a_compose_run_is_cvfl_simulate_of_its_config_over_mutual_tls(surplus_run):
+    run = surplus_run
+    assert run["codes"]["server"] == [0] and sorted(run["codes"]["vehicle"])[:3] == [0, 0, 0], run["server_log"]
+    assert run["certs"] == 0
+    assert any(check["ExitCode"] == 0 for check in run["health"]["Log"]), run["health"]  # the vehicles waited for it
+    assert docker_demo.transport_problems(run["server_log"], run["summary"], 3) == []
+    joined = [int(m[1]) for _, log in run["vehicles"].values() for m in re.finditer(r"vehicle (\d+) joined", log)]
+    assert sorted(joined) == [0, 1, 2]  # one certificate each
     # the containers read the data set at /data; the same files on this host
-    config = load_config(out / "config.toml", [f"run.data_dir={DEBIAN_FASHION_MNIST_DIR}"])
+    config = load_config(run["out"] / "config.toml", [f"run.data_dir={DEBIAN_FASHION_MNIST_DIR}"])
     assert (config.run.vehicles, config.run.rounds, config.run.seed) == (3, 3, 2)
     simulated, _ = run_simulation(config)
-    assert_same_metrics(networked, simulated)
-    assert summary["rounds"] == 3
+    assert_same_metrics(run["networked"], simulated)
+    assert run["summary"]["rounds"] == 3
+
+
+def test_a_replica_beyond_vehicles_is_refused_and_the_run_completes(surplus_run):
+    refused = [log for code, log in surplus_run["vehicles"].values() if code != 0]
+    assert len(refused) == 1, surplus_run["codes"]
+    assert "in use" in refused[0]  # every vehicle certificate of the PKI volume is claimed
+    assert surplus_run["codes"]["server"] == [0]
+    assert surplus_run["summary"]["rounds"] == 3
 
 
 _HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes.fromhex("000000040000000000")  # + empty SETTINGS
@@ -239,15 +261,3 @@ def test_a_vehicle_killed_mid_round_is_counted_lost_and_the_run_completes(engine
     assert summary["rounds"] == 3
     assert metrics[1]["n_lost"] >= 1
     assert summary["total_n_lost"] >= 1
-
-
-def test_a_replica_beyond_vehicles_is_refused_and_the_run_completes(engine, tmp_path):
-    with ComposeRun(engine, VEHICLES=2, ROUNDS=2) as run:
-        run.up("--scale", "vehicle=3")
-        codes = run.wait()
-        refused = [c for c in run.project.containers("vehicle") if run.project.exit_code(c) != 0]
-        assert len(refused) == 1, codes
-        assert "in use" in run.logs(refused[0])  # every vehicle certificate of the PKI volume is claimed
-        _, summary, _ = run.outputs(tmp_path)
-    assert _by_service(codes)["server"] == [0]
-    assert summary["rounds"] == 2
