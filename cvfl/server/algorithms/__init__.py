@@ -10,6 +10,7 @@ names (built in, or a plug-in's factory). The MEC plans and aggregates with it; 
 from __future__ import annotations
 
 from collections.abc import Callable
+from importlib import import_module
 
 from cvfl.core.choices import ALGORITHMS
 from cvfl.core.config import Config
@@ -19,66 +20,27 @@ from cvfl.rounds.algorithm import Algorithm
 # Each built-in is imported when a run names it, not with this package: each brings its own solvers (CVFL's
 # b-matching, scipy's optimisers; CFL's and FedDrift's clustering), which a run of another algorithm, and a vehicle
 # loading a plug-in's head tier, need not load.
-
-
-def _cvfl() -> type:
-    from cvfl.server.algorithms.cvfl import Cvfl
-
-    return Cvfl
-
-
-def _vanilla() -> type:
-    from cvfl.server.algorithms.vanilla import Vanilla
-
-    return Vanilla
-
-
-def _sampled() -> type:
-    from cvfl.server.algorithms.sampled import FedAvgSampled
-
-    return FedAvgSampled
-
-
-def _hierfavg() -> type:
-    from cvfl.server.algorithms.hierfavg import HierFavg
-
-    return HierFavg
-
-
-def _cfl() -> type:
-    from cvfl.server.algorithms.cfl import Cfl
-
-    return Cfl
-
-
-def _fedprox() -> type:
-    from cvfl.server.algorithms.fedprox import Fedprox
-
-    return Fedprox
-
-
-def _ifca() -> type:
-    from cvfl.server.algorithms.ifca import Ifca
-
-    return Ifca
-
-
-def _feddrift() -> type:
-    from cvfl.server.algorithms.feddrift import FedDrift
-
-    return FedDrift
-
-
-BUILT_IN: dict[str, Callable[[], type]] = {  # name -> its class, imported on the call
-    "cvfl": _cvfl,
-    "vanilla": _vanilla,
-    "fedavg-sampled": _sampled,
-    "hierfavg": _hierfavg,
-    "cfl": _cfl,
-    "fedprox": _fedprox,
-    "ifca": _ifca,
-    "feddrift": _feddrift,
+_CLASSES = {  # name -> (its module in this package, its class)
+    "cvfl": ("cvfl", "Cvfl"),
+    "vanilla": ("vanilla", "Vanilla"),
+    "fedavg-sampled": ("sampled", "FedAvgSampled"),
+    "hierfavg": ("hierfavg", "HierFavg"),
+    "cfl": ("cfl", "Cfl"),
+    "fedprox": ("fedprox", "Fedprox"),
+    "ifca": ("ifca", "Ifca"),
+    "feddrift": ("feddrift", "FedDrift"),
 }
+
+
+def _importer(module: str, name: str) -> Callable[[], type]:
+    def load() -> type:
+        return getattr(import_module(f"{__name__}.{module}"), name)
+
+    return load
+
+
+BUILT_IN: dict[str, Callable[[], type]] = {key: _importer(*where) for key, where in _CLASSES.items()}
+"""Each built-in algorithm's name -> a function returning its class, imported on the call."""
 assert tuple(BUILT_IN) == ALGORITHMS, "core.choices.ALGORITHMS names the built-in algorithms"
 
 
