@@ -188,8 +188,7 @@ def accuracy(model: nn.Module, features: torch.Tensor, labels: torch.Tensor) -> 
     if labels.shape[0] == 0:
         return 0.0
     model.eval()
-    predicted = model(features).argmax(dim=1)
-    return float((predicted == labels).float().mean())
+    return _share_predicted(model(features), labels)
 
 
 @torch.no_grad()
@@ -199,6 +198,10 @@ def mean_cross_entropy(model: nn.Module, features: torch.Tensor, labels: torch.T
         return 0.0
     model.eval()
     return float(nn.functional.cross_entropy(model(features), labels))
+
+
+def _share_predicted(logits: torch.Tensor, labels: torch.Tensor) -> float:
+    return float((logits.argmax(dim=1) == labels).float().mean())
 
 
 def evaluate_with_loss(
@@ -221,7 +224,7 @@ def _accuracy_and_cross_entropy(model: nn.Module, features: torch.Tensor, labels
         return 0.0, 0.0
     model.eval()
     logits = model(features)
-    return float((logits.argmax(dim=1) == labels).float().mean()), float(nn.functional.cross_entropy(logits, labels))
+    return _share_predicted(logits, labels), float(nn.functional.cross_entropy(logits, labels))
 
 
 class ImageTask:
